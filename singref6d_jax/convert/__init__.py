@@ -1,0 +1,1 @@
+"""Checkpoint conversion: official PyTorch / Hugging Face / kornia weights -> our param trees."""

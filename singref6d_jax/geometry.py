@@ -1,0 +1,228 @@
+"""Camera geometry and SE(3) helpers (plain ``jnp``, batched, jit-able, no Flax).
+
+Conventions (see ``DESIGN.md`` §2):
+
+* units are metres and radians;
+* a pose ``T`` is a 4x4 float32 matrix mapping model/object coordinates to camera
+  coordinates (``T_m2c``): ``p_cam = R @ p_obj + t``;
+* pixel coordinates ``uv`` are ``(u, v) = (column, row)`` of the pixel *centre*
+  convention used by OpenCV and BOP: pixel ``(i, j)`` (row ``i``, column ``j``) has
+  ``uv = (j, i)``;
+* depth is float32 metres along the optical axis (``z``), ``0`` = invalid;
+* every function accepts arbitrary leading batch dimensions ``...``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "check_intrinsics",
+    "backproject_points",
+    "backproject_depth",
+    "project",
+    "transform_points",
+    "se3",
+    "se3_inverse",
+    "se3_compose",
+    "rotation_error",
+    "translation_error",
+    "compose_query_pose",
+    "relative_pose",
+    "crop_intrinsics",
+]
+
+
+def check_intrinsics(K, name: str = "K") -> np.ndarray:
+    """Validate (host side) intrinsics of shape ``[..., 3, 3]``.
+
+    Raises ``ValueError`` naming ``name`` for a wrong shape, non-finite entries or a
+    singular matrix (``fx * fy == 0``). Returns ``K`` as a float32 NumPy array.
+    """
+    K = np.asarray(K)
+    if K.ndim < 2 or K.shape[-2:] != (3, 3):
+        raise ValueError(f"{name}: got shape {K.shape}, expected [..., 3, 3] intrinsics")
+    if not np.issubdtype(K.dtype, np.floating) and not np.issubdtype(K.dtype, np.integer):
+        raise ValueError(f"{name}: got dtype {K.dtype}, expected a real floating dtype")
+    K = K.astype(np.float32)
+    if not np.all(np.isfinite(K)):
+        raise ValueError(f"{name}: got non-finite entries, expected finite intrinsics")
+    det = np.abs(np.linalg.det(K.astype(np.float64)))
+    if np.any(det < 1e-12):
+        raise ValueError(f"{name}: got a singular matrix (|det| = {det.min():.3g}), "
+                         "expected invertible intrinsics (fx, fy != 0)")
+    return K
+
+
+def backproject_points(uv: jax.Array, z: jax.Array, K: jax.Array) -> jax.Array:
+    """Lift pixels to 3-D camera points.
+
+    Args:
+      uv: ``[..., N, 2]`` pixel coordinates ``(u, v)`` (column, row), float.
+      z: ``[..., N]`` depth in metres along the optical axis.
+      K: ``[..., 3, 3]`` intrinsics.
+    Returns:
+      ``[..., N, 3]`` points in the camera frame (metres): ``z * K^-1 [u, v, 1]``.
+    """
+    uv = jnp.asarray(uv, jnp.float32)
+    z = jnp.asarray(z, jnp.float32)
+    K = jnp.asarray(K, jnp.float32)
+    fx = K[..., 0, 0][..., None]
+    fy = K[..., 1, 1][..., None]
+    cx = K[..., 0, 2][..., None]
+    cy = K[..., 1, 2][..., None]
+    s = K[..., 0, 1][..., None]  # skew, almost always 0
+    y = (uv[..., 1] - cy) / fy
+    x = (uv[..., 0] - cx - s * y) / fx
+    return jnp.stack([x * z, y * z, z], axis=-1)
+
+
+def backproject_depth(depth: jax.Array, K: jax.Array) -> jax.Array:
+    """Back-project a whole depth map.
+
+    Args:
+      depth: ``[..., H, W]`` metres (0 = invalid; invalid pixels give ``z = 0`` points).
+      K: ``[..., 3, 3]`` intrinsics.
+    Returns:
+      ``[..., H, W, 3]`` camera-frame points.
+    """
+    depth = jnp.asarray(depth, jnp.float32)
+    H, W = depth.shape[-2:]
+    v, u = jnp.meshgrid(jnp.arange(H, dtype=jnp.float32), jnp.arange(W, dtype=jnp.float32),
+                        indexing="ij")
+    uv = jnp.stack([u, v], -1).reshape(H * W, 2)
+    batch = depth.shape[:-2]
+    uv = jnp.broadcast_to(uv, batch + (H * W, 2))
+    pts = backproject_points(uv, depth.reshape(batch + (H * W,)), K)
+    return pts.reshape(batch + (H, W, 3))
+
+
+def project(points: jax.Array, K: jax.Array, eps: float = 1e-9):
+    """Project camera-frame points to pixels.
+
+    Args:
+      points: ``[..., N, 3]`` camera-frame points (metres).
+      K: ``[..., 3, 3]`` intrinsics.
+    Returns:
+      ``(uv, z)``: ``[..., N, 2]`` pixel coordinates and ``[..., N]`` depth. Points with
+      ``z <= eps`` are projected with ``z`` clamped to ``eps`` (finite, far off-image);
+      check ``z > 0`` for visibility.
+    """
+    points = jnp.asarray(points, jnp.float32)
+    K = jnp.asarray(K, jnp.float32)
+    z = points[..., 2]
+    zs = jnp.where(z > eps, z, eps)
+    p = jnp.einsum("...ij,...nj->...ni", K, points)
+    uv = p[..., :2] / zs[..., None]
+    return uv, z
+
+
+def transform_points(T: jax.Array, points: jax.Array) -> jax.Array:
+    """Apply ``T`` (``[..., 4, 4]``) to ``points`` (``[..., N, 3]``): ``R p + t``."""
+    T = jnp.asarray(T, jnp.float32)
+    points = jnp.asarray(points, jnp.float32)
+    return jnp.einsum("...ij,...nj->...ni", T[..., :3, :3], points) + T[..., None, :3, 3]
+
+
+def se3(R: jax.Array, t: jax.Array) -> jax.Array:
+    """Build ``[..., 4, 4]`` from ``R`` ``[..., 3, 3]`` and ``t`` ``[..., 3]``."""
+    R = jnp.asarray(R, jnp.float32)
+    t = jnp.asarray(t, jnp.float32)
+    batch = jnp.broadcast_shapes(R.shape[:-2], t.shape[:-1])
+    top = jnp.concatenate([jnp.broadcast_to(R, batch + (3, 3)),
+                           jnp.broadcast_to(t, batch + (3,))[..., None]], axis=-1)
+    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], jnp.float32), batch + (1, 4))
+    return jnp.concatenate([top, bottom], axis=-2)
+
+
+def se3_inverse(T: jax.Array) -> jax.Array:
+    """Closed-form inverse of a rigid transform: ``[R^T, -R^T t]``."""
+    T = jnp.asarray(T, jnp.float32)
+    Rt = jnp.swapaxes(T[..., :3, :3], -1, -2)
+    t = -jnp.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
+    return se3(Rt, t)
+
+
+def se3_compose(A: jax.Array, B: jax.Array) -> jax.Array:
+    """``A @ B`` for batches of 4x4 transforms (apply ``B`` first, then ``A``)."""
+    return jnp.matmul(jnp.asarray(A, jnp.float32), jnp.asarray(B, jnp.float32))
+
+
+def rotation_error(R_est: jax.Array, R_gt: jax.Array) -> jax.Array:
+    """Geodesic angle (radians, in ``[0, pi]``) between rotations ``[..., 3, 3]``.
+
+    Uses ``atan2(||skew||, trace - 1)`` form for accuracy near 0 and pi.
+    Also accepts 4x4 poses (the rotation block is used).
+    """
+    R_est = jnp.asarray(R_est, jnp.float32)[..., :3, :3]
+    R_gt = jnp.asarray(R_gt, jnp.float32)[..., :3, :3]
+    M = jnp.einsum("...ji,...jk->...ik", R_est, R_gt)  # R_est^T R_gt
+    cos2 = M[..., 0, 0] + M[..., 1, 1] + M[..., 2, 2] - 1.0
+    w = jnp.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0],
+                   M[..., 1, 0] - M[..., 0, 1]], -1)
+    sin2 = jnp.sqrt(jnp.sum(w * w, -1) + 1e-30)
+    return jnp.arctan2(sin2, cos2)
+
+
+def translation_error(T_est: jax.Array, T_gt: jax.Array) -> jax.Array:
+    """Euclidean distance (metres) between the translations of two ``[..., 4, 4]`` poses
+    (or between two ``[..., 3]`` vectors)."""
+    a = jnp.asarray(T_est, jnp.float32)
+    b = jnp.asarray(T_gt, jnp.float32)
+    if a.shape[-2:] == (4, 4):
+        a = a[..., :3, 3]
+    if b.shape[-2:] == (4, 4):
+        b = b[..., :3, 3]
+    return jnp.linalg.norm(a - b, axis=-1)
+
+
+def compose_query_pose(T_q2r: jax.Array, T_ref: jax.Array) -> jax.Array:
+    """Query object pose from the relative camera motion and the reference pose.
+
+    Derivation. Let ``P_g`` be object-frame points, ``T_q`` and ``T_r`` the query and
+    reference object->camera poses, so ``P_q = T_q P_g`` and ``P_r = T_r P_g``. The
+    relative transform maps query-camera points to reference-camera points,
+    ``P_r = T_q2r P_q``. The paper writes ``P_g = T_q^-1 P_q = T_r^-1 P_r``; substituting
+    ``P_r`` gives ``T_q^-1 P_q = T_r^-1 T_q2r P_q`` for all ``P_q``, i.e.
+    ``T_q^-1 = T_r^-1 T_q2r`` (the paper's equation), hence
+    ``T_q = inv(T_q2r) @ T_r``.
+
+    Args:
+      T_q2r: ``[..., 4, 4]`` query-camera -> reference-camera transform.
+      T_ref: ``[..., 4, 4]`` reference object->camera pose.
+    Returns:
+      ``[..., 4, 4]`` query object->camera pose.
+    """
+    return se3_compose(se3_inverse(T_q2r), T_ref)
+
+
+def relative_pose(T_query: jax.Array, T_ref: jax.Array) -> jax.Array:
+    """Ground-truth ``T_q2r = T_ref @ inv(T_query)`` (inverse of :func:`compose_query_pose`)."""
+    return se3_compose(T_ref, se3_inverse(T_query))
+
+
+def crop_intrinsics(K: jax.Array, box: jax.Array, out_hw: tuple[int, int]) -> jax.Array:
+    """Intrinsics of an axis-aligned crop resized to ``out_hw``.
+
+    Args:
+      K: ``[..., 3, 3]``.
+      box: ``[..., 4]`` crop ``(x0, y0, x1, y1)`` in pixels (continuous coordinates of the
+        crop's outer edges, pixel centres at integers as in :func:`backproject_points`).
+      out_hw: output ``(H, W)``.
+    Returns:
+      ``[..., 3, 3]`` such that a crop pixel ``(u', v')`` maps to the source pixel
+      ``u = x0 - 0.5 + (u' + 0.5) * (x1 - x0) / W`` (and likewise for ``v``).
+    """
+    K = jnp.asarray(K, jnp.float32)
+    box = jnp.asarray(box, jnp.float32)
+    H, W = out_hw
+    sx = W / (box[..., 2] - box[..., 0])
+    sy = H / (box[..., 3] - box[..., 1])
+    # u' = (u - x0 + 0.5) * sx - 0.5
+    A = jnp.zeros(K.shape, jnp.float32)
+    A = A.at[..., 0, 0].set(sx).at[..., 1, 1].set(sy).at[..., 2, 2].set(1.0)
+    A = A.at[..., 0, 2].set((0.5 - box[..., 0]) * sx - 0.5)
+    A = A.at[..., 1, 2].set((0.5 - box[..., 1]) * sy - 0.5)
+    return jnp.matmul(A, K)

@@ -1,0 +1,319 @@
+"""Rigid registration from 3-D–3-D correspondences (plain ``jnp``, jit-able, no Flax).
+
+* :func:`weighted_procrustes` — weighted Kabsch/Umeyama (rotation + translation, no scale),
+  batched, reflection-safe, zero-weight safe.
+* :func:`spectral_filter` — training-free spatial-consistency scores (pairwise length
+  compatibility + leading eigenvector, in the spirit of PointDSC / SC²-PCR). The paper uses
+  a learned PointDSC; this needs no weights.
+* :func:`ransac` — a fixed number of 3-point hypotheses evaluated with ``vmap`` in one
+  ``jit``, samples drawn only among valid entries of a padded correspondence set, a metric
+  inlier threshold, then iteratively-reweighted least-squares refinement on the inliers.
+
+Correspondences are padded to a static size ``N`` with a boolean ``valid`` mask. The
+transform solved for maps ``src`` onto ``dst``: ``dst ≈ R @ src + t`` (for SingRef6D:
+``src`` = query-camera points, ``dst`` = reference-camera points, ``T = T_q2r``).
+Failure is a value: ``valid=False`` with an identity pose, never NaN.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from singref6d_jax.geometry import se3
+
+__all__ = ["RansacConfig", "PoseResult", "weighted_procrustes", "spectral_filter", "ransac",
+           "solve_pose", "check_correspondences"]
+
+
+@dataclass(frozen=True)
+class RansacConfig:
+    """Static RANSAC settings (hashable: pass as a static argument).
+
+    Attributes:
+      num_hypotheses: number of 3-point hypotheses, all evaluated in parallel.
+      inlier_threshold: residual (metres) below which a correspondence is an inlier.
+      refine_iters: IRLS iterations on the inliers of the best hypothesis (0 = none).
+      min_inliers: fewer inliers than this -> ``valid=False``.
+      prefilter: ``None`` or ``"spectral"`` (see :func:`spectral_filter`).
+      spectral_sigma: length-difference scale (metres) of the compatibility kernel.
+      spectral_keep: keep correspondences whose spectral score >= this fraction of the max.
+      min_sample_area: a 3-point sample whose triangle area (m²) is below this, in either
+        point set, is degenerate and gets no vote.
+    """
+    num_hypotheses: int = 1024
+    inlier_threshold: float = 0.01
+    refine_iters: int = 5
+    min_inliers: int = 3
+    prefilter: str | None = None
+    spectral_sigma: float = 0.01
+    spectral_keep: float = 0.1
+    min_sample_area: float = 1e-8
+
+    def __post_init__(self):
+        if self.num_hypotheses < 1:
+            raise ValueError(f"num_hypotheses: got {self.num_hypotheses}, expected >= 1")
+        if not self.inlier_threshold > 0:
+            raise ValueError(f"inlier_threshold: got {self.inlier_threshold}, expected > 0 m")
+        if self.prefilter not in (None, "spectral"):
+            raise ValueError(f"prefilter: got {self.prefilter!r}, expected None or 'spectral'")
+        if self.min_inliers < 3:
+            raise ValueError(f"min_inliers: got {self.min_inliers}, expected >= 3")
+
+
+class PoseResult(NamedTuple):
+    """Output of :func:`ransac` (leading batch dims ``...`` as the input).
+
+    T: ``[..., 4, 4]`` src->dst transform (identity where ``valid`` is False).
+    inliers: ``[..., N]`` bool inlier mask under the final ``T`` (all False if invalid).
+    num_inliers: ``[...]`` int32. valid: ``[...]`` bool.
+    """
+    T: jax.Array
+    inliers: jax.Array
+    num_inliers: jax.Array
+    valid: jax.Array
+
+
+def check_correspondences(src, dst, valid=None):
+    """Host-side validation of ``src``/``dst`` ``[..., N, 3]`` and ``valid`` ``[..., N]``."""
+    import numpy as np
+
+    for name, a in (("src", src), ("dst", dst)):
+        shape = np.shape(a)
+        if len(shape) < 2 or shape[-1] != 3:
+            raise ValueError(f"{name}: got shape {tuple(shape)}, expected [..., N, 3] points")
+        dt = getattr(a, "dtype", np.asarray(a).dtype)
+        if not jnp.issubdtype(dt, jnp.floating):
+            raise ValueError(f"{name}: got dtype {dt}, expected floating point metres")
+    if np.shape(src) != np.shape(dst):
+        raise ValueError(f"dst: got shape {tuple(np.shape(dst))}, expected the shape of src "
+                         f"{tuple(np.shape(src))}")
+    if valid is not None and np.shape(valid) != np.shape(src)[:-1]:
+        raise ValueError(f"valid: got shape {tuple(np.shape(valid))}, expected "
+                         f"{tuple(np.shape(src)[:-1])}")
+
+
+def weighted_procrustes(src: jax.Array, dst: jax.Array, w: jax.Array | None = None,
+                        eps: float = 1e-12):
+    """Weighted least-squares rigid transform ``argmin_{R,t} Σ w_i ||R src_i + t - dst_i||²``.
+
+    Args:
+      src, dst: ``[..., N, 3]`` points. w: ``[..., N]`` non-negative weights (default 1).
+    Returns:
+      ``(T, ok)``: ``[..., 4, 4]`` transform (identity where not ``ok``) and ``[...]`` bool,
+      False when the total weight is ~0 or the result is non-finite. ``det(R) = +1`` always
+      (reflections are corrected, Umeyama 1991).
+    """
+    src = jnp.asarray(src, jnp.float32)
+    dst = jnp.asarray(dst, jnp.float32)
+    if w is None:
+        w = jnp.ones(src.shape[:-1], jnp.float32)
+    w = jnp.maximum(jnp.asarray(w, jnp.float32), 0.0)
+    wsum = jnp.sum(w, axis=-1, keepdims=True)
+    ok = wsum[..., 0] > eps
+    wn = w / jnp.where(wsum > eps, wsum, 1.0)
+    mu_s = jnp.einsum("...n,...nd->...d", wn, src)
+    mu_d = jnp.einsum("...n,...nd->...d", wn, dst)
+    xs = src - mu_s[..., None, :]
+    xd = dst - mu_d[..., None, :]
+    H = jnp.einsum("...n,...ni,...nj->...ij", wn, xs, xd, precision="highest")  # Σ w s d^T
+    U, _, Vh = jnp.linalg.svd(H)
+    V = jnp.swapaxes(Vh, -1, -2)
+    d = jnp.sign(jnp.linalg.det(jnp.matmul(V, jnp.swapaxes(U, -1, -2))))
+    d = jnp.where(d == 0, 1.0, d)
+    D = jnp.ones(H.shape[:-1], jnp.float32).at[..., 2].set(d)
+    R = jnp.einsum("...ij,...j,...kj->...ik", V, D, U)
+    t = mu_d - jnp.einsum("...ij,...j->...i", R, mu_s)
+    T = se3(R, t)
+    finite = jnp.all(jnp.isfinite(T), axis=(-2, -1))
+    ok = ok & finite
+    eye = jnp.broadcast_to(jnp.eye(4, dtype=jnp.float32), T.shape)
+    return jnp.where(ok[..., None, None], T, eye), ok
+
+
+def _residuals_sq(T: jax.Array, src: jax.Array, dst: jax.Array) -> jax.Array:
+    """Squared residuals ``||R src + t - dst||²``: T ``[..., 4, 4]``, points ``[..., N, 3]``
+    -> ``[..., N]``. Written as broadcast multiply-adds (one fused elementwise loop) rather
+    than a batched matmul, which XLA:CPU lays out poorly for 3-vectors."""
+    out = 0.0
+    for i in range(3):
+        p = (T[..., i, 0, None] * src[..., 0] + T[..., i, 1, None] * src[..., 1]
+             + T[..., i, 2, None] * src[..., 2] + T[..., i, 3, None] - dst[..., i])
+        out = out + p * p
+    return out
+
+
+def spectral_filter(src: jax.Array, dst: jax.Array, valid: jax.Array, *, sigma: float = 0.01,
+                    iters: int = 30) -> jax.Array:
+    """Spatial-consistency score of each correspondence (unbatched: ``vmap`` for batches).
+
+    A rigid motion preserves distances, so correspondences ``i, j`` are compatible when
+    ``|‖src_i − src_j‖ − ‖dst_i − dst_j‖|`` is small. The compatibility matrix
+    ``M_ij = max(0, 1 − d_ij² / σ²)`` (zero on the diagonal and for invalid entries) has a
+    leading eigenvector concentrated on the largest mutually consistent (inlier) cluster;
+    it is found by power iteration.
+
+    Args:
+      src, dst: ``[N, 3]``; valid: ``[N]`` bool; sigma: metres.
+    Returns:
+      ``[N]`` float32 scores in ``[0, 1]`` (max-normalised; 0 for invalid entries).
+    """
+    src = jnp.asarray(src, jnp.float32)
+    dst = jnp.asarray(dst, jnp.float32)
+    v = jnp.asarray(valid, bool)
+
+    def pdist(x):
+        sq = jnp.sum(x * x, -1)
+        d2 = sq[:, None] + sq[None, :] - 2.0 * jnp.matmul(x, x.T, precision="highest")
+        return jnp.sqrt(jnp.maximum(d2, 0.0))
+
+    diff = pdist(src) - pdist(dst)
+    M = jnp.maximum(0.0, 1.0 - (diff * diff) / (sigma * sigma))
+    vv = v[:, None] & v[None, :]
+    M = jnp.where(vv, M, 0.0) * (1.0 - jnp.eye(src.shape[0], dtype=jnp.float32))
+
+    x0 = v.astype(jnp.float32)
+
+    def body(_, x):
+        y = M @ x
+        return y / jnp.maximum(jnp.linalg.norm(y), 1e-12)
+
+    x = jax.lax.fori_loop(0, iters, body, x0 / jnp.maximum(jnp.linalg.norm(x0), 1e-12))
+    x = jnp.where(v, jnp.abs(x), 0.0)
+    return x / jnp.maximum(jnp.max(x), 1e-12)
+
+
+def _sample_triplets(key: jax.Array, n_valid: jax.Array, num: int) -> jax.Array:
+    """``[num, 3]`` distinct indices in ``[0, n_valid)`` (requires n_valid >= 3 to be
+    meaningful; clamped otherwise)."""
+    n = jnp.maximum(n_valid, 3)
+    k0, k1, k2 = jax.random.split(key, 3)
+    i0 = jax.random.randint(k0, (num,), 0, n)
+    i1 = jax.random.randint(k1, (num,), 0, n - 1)
+    i1 = i1 + (i1 >= i0)
+    lo, hi = jnp.minimum(i0, i1), jnp.maximum(i0, i1)
+    i2 = jax.random.randint(k2, (num,), 0, n - 2)
+    i2 = i2 + (i2 >= lo)
+    i2 = i2 + (i2 >= hi)
+    return jnp.stack([i0, i1, i2], -1)
+
+
+def _spans_plane(p: jax.Array, mask: jax.Array) -> jax.Array:
+    """True when the masked points are not (near-)collinear: the second eigenvalue of their
+    covariance exceeds 1e-6 of the first. A rotation about a line is unobservable."""
+    w = mask.astype(jnp.float32)
+    n = jnp.maximum(jnp.sum(w), 1.0)
+    mu = jnp.sum(p * w[:, None], 0) / n
+    x = (p - mu) * w[:, None]
+    ev = jnp.linalg.eigvalsh(jnp.matmul(x.T, x, precision="highest") / n)   # ascending
+    return (ev[1] > 1e-6 * ev[2]) & (ev[2] > 0)
+
+
+def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig) -> PoseResult:
+    N = src.shape[0]
+    valid = valid & jnp.all(jnp.isfinite(src), -1) & jnp.all(jnp.isfinite(dst), -1)
+    src = jnp.where(valid[:, None], src, 0.0)
+    dst = jnp.where(valid[:, None], dst, 0.0)
+    if cfg.prefilter == "spectral":
+        sc = spectral_filter(src, dst, valid, sigma=cfg.spectral_sigma)
+        keep = valid & (sc >= cfg.spectral_keep)
+        valid_s = jnp.where(jnp.sum(keep) >= 3, keep, valid)
+    else:
+        valid_s = valid
+    n_valid = jnp.sum(valid_s).astype(jnp.int32)
+
+    # Valid entries first (stable), so uniform indices in [0, n_valid) hit valid entries.
+    order = jnp.argsort(~valid_s, stable=True)
+    idx = order[_sample_triplets(key, n_valid, cfg.num_hypotheses)]       # [H, 3]
+    s3, d3 = src[idx], dst[idx]                                             # [H, 3, 3]
+
+    def well_shaped(p):
+        # twice the triangle area vs. its squared edge lengths: ~0 for (near-)collinear or
+        # coincident samples, scale-free, so float32 rounding on long thin triangles fails it
+        e1, e2, e3 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 2] - p[:, 1]
+        a2 = jnp.linalg.norm(jnp.cross(e1, e2), axis=-1)
+        l2 = jnp.sum(e1 * e1, -1) + jnp.sum(e2 * e2, -1) + jnp.sum(e3 * e3, -1)
+        return (0.5 * a2 > cfg.min_sample_area) & (a2 > 1e-3 * l2)
+
+    nondeg = well_shaped(s3) & well_shaped(d3)
+    Th, ok = weighted_procrustes(s3, d3)                                    # [H, 4, 4]
+    ok = ok & nondeg & (n_valid >= 3)
+    th = cfg.inlier_threshold
+    r2 = _residuals_sq(Th, src[None], dst[None])                            # [H, N]
+    # MSAC score (Torr & Zisserman 2000): each valid correspondence contributes
+    # 1 - min(r²/th², 1), i.e. an inlier count that also prefers smaller inlier residuals.
+    gain = jnp.where(valid[None], 1.0 - jnp.minimum(r2 * (1.0 / (th * th)), 1.0), 0.0)
+    score = jnp.where(ok, jnp.sum(gain, -1), -jnp.inf)
+    best = jnp.argmax(score)
+    T = Th[best]
+    any_ok = jnp.any(ok)
+
+    # IRLS refinement on the inliers with Geman–McClure weights.
+    def refine(_, carry):
+        T, _ = carry
+        r2 = _residuals_sq(T, src, dst)
+        inl_w = valid & (r2 < th * th)
+        w = inl_w * weight * (th * th / (th * th + r2)) ** 2
+        Tn, okn = weighted_procrustes(src, dst, w)
+        use = okn & (jnp.sum(inl_w) >= 3)
+        return jnp.where(use, Tn, T), use
+
+    if cfg.refine_iters > 0:
+        T, _ = jax.lax.fori_loop(0, cfg.refine_iters, refine, (T, jnp.array(True)))
+    inliers = valid & (_residuals_sq(T, src, dst) < th * th)
+    num = jnp.sum(inliers).astype(jnp.int32)
+    is_valid = (any_ok & (num >= cfg.min_inliers) & jnp.all(jnp.isfinite(T))
+                & _spans_plane(src, inliers))
+    T = jnp.where(is_valid, T, jnp.eye(4, dtype=jnp.float32))
+    inliers = inliers & is_valid
+    return PoseResult(T, inliers, jnp.where(is_valid, num, 0), is_valid)
+
+
+def ransac(key: jax.Array, src: jax.Array, dst: jax.Array, valid: jax.Array | None = None,
+           weight: jax.Array | None = None, cfg: RansacConfig = RansacConfig()) -> PoseResult:
+    """Robust ``src -> dst`` rigid transform from padded correspondences (jit-able).
+
+    Args:
+      key: PRNG key (``[2]`` or a typed key); for a batch one key is split per item.
+      src, dst: ``[..., N, 3]`` float points (metres).
+      valid: ``[..., N]`` bool (default all True). Non-finite points are treated as invalid.
+      weight: ``[..., N]`` non-negative confidence used in the refinement (default 1).
+      cfg: :class:`RansacConfig` (static).
+    Returns:
+      :class:`PoseResult`. Deterministic for a given key.
+    """
+    src = jnp.asarray(src, jnp.float32)
+    dst = jnp.asarray(dst, jnp.float32)
+    if valid is None:
+        valid = jnp.ones(src.shape[:-1], bool)
+    valid = jnp.asarray(valid, bool)
+    if weight is None:
+        weight = jnp.ones(src.shape[:-1], jnp.float32)
+    weight = jnp.asarray(weight, jnp.float32)
+    batch = src.shape[:-2]
+    if not batch:
+        return _ransac_single(key, src, dst, valid, weight, cfg)
+    nb = 1
+    for b in batch:
+        nb *= b
+    keys = jax.random.split(key, nb)
+    flat = lambda a: a.reshape((nb,) + a.shape[len(batch):])
+    out = jax.vmap(lambda k, s, d, v, w: _ransac_single(k, s, d, v, w, cfg))(
+        keys, flat(src), flat(dst), flat(valid), flat(weight))
+    return jax.tree_util.tree_map(lambda a: a.reshape(batch + a.shape[1:]), out)
+
+
+_ransac_jit = jax.jit(ransac, static_argnames=("cfg",))
+
+
+def solve_pose(key, src, dst, valid=None, weight=None, cfg: RansacConfig = RansacConfig()
+               ) -> PoseResult:
+    """Validated, jitted :func:`ransac` (host entry point; raises ``ValueError`` on bad
+    shapes or dtypes)."""
+    check_correspondences(src, dst, valid)
+    if weight is not None and jnp.shape(weight) != jnp.shape(src)[:-1]:
+        raise ValueError(f"weight: got shape {jnp.shape(weight)}, expected {jnp.shape(src)[:-1]}")
+    return _ransac_jit(key, src, dst, valid, weight, cfg=cfg)

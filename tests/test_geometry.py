@@ -1,0 +1,106 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from scipy.spatial.transform import Rotation
+
+from singref6d_jax import geometry as g
+
+
+def _rand_T(seed):
+    rng = np.random.default_rng(seed)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=seed).as_matrix()
+    T[:3, 3] = rng.normal(size=3)
+    return T.astype(np.float32)
+
+
+K = np.array([[500.0, 0, 320.5], [0, 480.0, 240.25], [0, 0, 1]], np.float32)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000))
+def test_project_backproject_roundtrip(seed):
+    rng = np.random.default_rng(seed)
+    uv = rng.uniform(0, 640, (50, 2)).astype(np.float32)
+    z = rng.uniform(0.2, 5, 50).astype(np.float32)
+    p = g.backproject_points(uv, z, K)
+    uv2, z2 = g.project(p, K)
+    np.testing.assert_allclose(uv2, uv, atol=2e-3)
+    np.testing.assert_allclose(z2, z, rtol=1e-6)
+    # the explicit pinhole formula, written independently
+    np.testing.assert_allclose(p[:, 0], (uv[:, 0] - K[0, 2]) / K[0, 0] * z, rtol=1e-5, atol=1e-6)
+
+
+def test_backproject_depth_matches_points_and_batches():
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0.5, 2, (2, 5, 7)).astype(np.float32)
+    Ks = np.stack([K, K * np.array([[2, 1, 1], [1, 2, 1], [1, 1, 1]], np.float32)])
+    P = g.backproject_depth(depth, Ks)
+    assert P.shape == (2, 5, 7, 3)
+    # pixel (row 3, col 4) of the second image
+    p = g.backproject_points(np.array([[4.0, 3.0]]), depth[1, 3:4, 4], Ks[1])
+    np.testing.assert_allclose(P[1, 3, 4], p[0], rtol=1e-6)
+
+
+def test_se3_inverse_compose():
+    T = np.stack([_rand_T(s) for s in range(4)])
+    I = g.se3_compose(T, g.se3_inverse(T))
+    np.testing.assert_allclose(I, np.broadcast_to(np.eye(4), I.shape), atol=1e-5)
+    np.testing.assert_allclose(g.se3_inverse(T), np.linalg.inv(T), atol=1e-5)
+
+
+def test_rotation_error_known_angles_and_pi():
+    for ang in [0.0, 1e-3, 0.3, 1.0, 2.5, np.pi]:
+        R = Rotation.from_rotvec([0, ang, 0]).as_matrix().astype(np.float32)
+        err = float(g.rotation_error(R, np.eye(3, dtype=np.float32)))
+        assert abs(err - ang) < 2e-3 if ang > 1e-2 else err < 2e-3, (ang, err)
+    # batched and symmetric
+    Ra, Rb = Rotation.random(5, random_state=1).as_matrix(), Rotation.random(5, random_state=2).as_matrix()
+    e1 = g.rotation_error(Ra.astype(np.float32), Rb.astype(np.float32))
+    e2 = g.rotation_error(Rb.astype(np.float32), Ra.astype(np.float32))
+    ref = np.linalg.norm(Rotation.from_matrix(Ra.transpose(0, 2, 1) @ Rb).as_rotvec(), axis=-1)
+    np.testing.assert_allclose(e1, ref, atol=1e-4)
+    np.testing.assert_allclose(e1, e2, atol=1e-5)
+
+
+def test_translation_error():
+    a, b = _rand_T(1), _rand_T(2)
+    assert abs(float(g.translation_error(a, b)) - np.linalg.norm(a[:3, 3] - b[:3, 3])) < 1e-6
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 10_000))
+def test_compose_query_pose_paper_identity(seed):
+    """T_q^-1 = T_r^-1 T_q2r (the paper's equation) and P_r = T_q2r P_q on object points."""
+    T_q, T_r = _rand_T(seed), _rand_T(seed + 1)
+    T_q2r = np.asarray(g.relative_pose(T_q, T_r))
+    P_g = np.random.default_rng(seed).normal(size=(10, 3)).astype(np.float32)
+    P_q = np.asarray(g.transform_points(T_q, P_g))
+    P_r = np.asarray(g.transform_points(T_r, P_g))
+    np.testing.assert_allclose(np.asarray(g.transform_points(T_q2r, P_q)), P_r, atol=1e-4)
+    T_est = g.compose_query_pose(T_q2r, T_r)
+    np.testing.assert_allclose(T_est, T_q, atol=1e-4)
+    np.testing.assert_allclose(np.linalg.inv(T_q), np.linalg.inv(T_r) @ T_q2r, atol=1e-4)
+
+
+def test_crop_intrinsics_maps_pixels():
+    box = np.array([100.0, 50.0, 300.0, 250.0], np.float32)
+    Kc = np.asarray(g.crop_intrinsics(K, box, (256, 256)))
+    p = np.array([[0.1, -0.05, 1.2]], np.float32)
+    uv, _ = g.project(p, K)
+    uvc, _ = g.project(p, Kc)
+    s = 256 / 200.0
+    np.testing.assert_allclose(uvc[0], (uv[0] - box[:2] + 0.5) * s - 0.5, atol=1e-3)
+
+
+def test_jit_and_bad_intrinsics():
+    f = jax.jit(g.backproject_depth)
+    assert f(jnp.ones((3, 4)), K).shape == (3, 4, 3)
+    with pytest.raises(ValueError, match="K"):
+        g.check_intrinsics(np.zeros((3, 3)))
+    with pytest.raises(ValueError, match=r"\[\.\.\., 3, 3\]"):
+        g.check_intrinsics(np.eye(4))
+    with pytest.raises(ValueError, match="non-finite"):
+        g.check_intrinsics(np.full((3, 3), np.nan))

@@ -1,0 +1,164 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from scipy.spatial.transform import Rotation
+
+from singref6d_jax import pose
+from singref6d_jax.geometry import rotation_error
+
+
+def _problem(seed, n=2000, outlier_frac=0.6, noise=0.002):
+    rng = np.random.default_rng(seed)
+    R = Rotation.random(random_state=seed).as_matrix()
+    t = rng.normal(size=3) * 0.2
+    src = rng.uniform(-0.1, 0.1, (n, 3)) + [0, 0, 0.6]
+    dst = src @ R.T + t + rng.normal(0, noise, (n, 3))
+    out = rng.random(n) < outlier_frac
+    dst[out] = rng.uniform(-0.1, 0.1, (out.sum(), 3)) + t + [0, 0, 0.6]
+    return src.astype(np.float32), dst.astype(np.float32), R, t, ~out
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 100_000), st.integers(3, 60))
+def test_procrustes_exact_noiseless(seed, n):
+    rng = np.random.default_rng(seed)
+    R = Rotation.random(random_state=seed).as_matrix()
+    t = rng.normal(size=3)
+    src = rng.normal(size=(n, 3))
+    dst = src @ R.T + t
+    T, ok = pose.weighted_procrustes(src.astype(np.float32), dst.astype(np.float32))
+    assert bool(ok)
+    np.testing.assert_allclose(np.asarray(T[:3, :3]), R, atol=2e-4)
+    np.testing.assert_allclose(np.asarray(T[:3, 3]), t, atol=2e-4)
+    assert abs(np.linalg.det(np.asarray(T[:3, :3])) - 1) < 1e-4
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 100_000))
+def test_procrustes_permutation_and_zero_weight_padding(seed):
+    rng = np.random.default_rng(seed)
+    src = rng.normal(size=(20, 3)).astype(np.float32)
+    dst = (src @ Rotation.random(random_state=seed).as_matrix().T + 0.3 + rng.normal(0, 0.05, (20, 3))).astype(np.float32)
+    w = rng.uniform(0.1, 1, 20).astype(np.float32)
+    T1, _ = pose.weighted_procrustes(src, dst, w)
+    perm = rng.permutation(20)
+    T2, _ = pose.weighted_procrustes(src[perm], dst[perm], w[perm])
+    pad = rng.normal(size=(13, 3)).astype(np.float32) * 100
+    T3, _ = pose.weighted_procrustes(np.concatenate([src, pad]), np.concatenate([dst, -pad]),
+                                     np.concatenate([w, np.zeros(13, np.float32)]))
+    np.testing.assert_allclose(T1, T2, atol=1e-5)
+    np.testing.assert_allclose(T1, T3, atol=1e-5)
+
+
+def test_procrustes_reflection_safe_and_zero_weight():
+    rng = np.random.default_rng(0)
+    src = rng.normal(size=(30, 3)).astype(np.float32)
+    dst = src * np.array([1, 1, -1], np.float32)          # a mirror: best proper rotation
+    T, ok = pose.weighted_procrustes(src, dst)
+    assert bool(ok) and np.linalg.det(np.asarray(T[:3, :3])) > 0.999
+    T, ok = pose.weighted_procrustes(src, dst, np.zeros(30, np.float32))
+    assert not bool(ok)
+    np.testing.assert_array_equal(np.asarray(T), np.eye(4))
+    # batched
+    Tb, okb = pose.weighted_procrustes(np.stack([src, src]), np.stack([src + 1, dst]))
+    assert Tb.shape == (2, 4, 4) and okb.shape == (2,)
+    np.testing.assert_allclose(np.asarray(Tb[0, :3, 3]), [1, 1, 1], atol=1e-5)
+
+
+@pytest.mark.parametrize("prefilter", [None, "spectral"])
+def test_ransac_60pct_outliers(prefilter):
+    src, dst, R, t, inl = _problem(1, outlier_frac=0.6)
+    cfg = pose.RansacConfig(prefilter=prefilter)
+    res = pose.solve_pose(jax.random.PRNGKey(0), src, dst, cfg=cfg)
+    assert bool(res.valid)
+    assert np.rad2deg(float(rotation_error(res.T[:3, :3], R.astype(np.float32)))) < 1.0
+    assert np.linalg.norm(np.asarray(res.T[:3, 3]) - t) < 0.002
+    found = np.asarray(res.inliers)
+    assert (found & inl).sum() > 0.9 * inl.sum()      # recovers the true inliers
+    assert int(res.num_inliers) == found.sum()
+
+
+def test_ransac_padding_and_determinism():
+    src, dst, R, t, _ = _problem(2, n=300, outlier_frac=0.5)
+    pad = np.full((200, 3), 7.0, np.float32)
+    valid = np.r_[np.ones(300, bool), np.zeros(200, bool)]
+    k = jax.random.PRNGKey(3)
+    a = pose.solve_pose(k, np.r_[src, pad], np.r_[dst, -pad], valid)
+    b = pose.solve_pose(k, np.r_[src, pad], np.r_[dst, -pad], valid)
+    np.testing.assert_array_equal(np.asarray(a.T), np.asarray(b.T))
+    assert not np.asarray(a.inliers)[300:].any()
+    assert np.rad2deg(float(rotation_error(a.T[:3, :3], R.astype(np.float32)))) < 1.5
+    # NaN entries that are marked valid are ignored rather than poisoning the result
+    src2 = np.r_[src, pad].copy()
+    src2[300:] = np.nan
+    c = pose.solve_pose(k, src2, np.r_[dst, -pad], np.ones(500, bool))
+    assert bool(c.valid) and np.all(np.isfinite(np.asarray(c.T)))
+
+
+def test_ransac_invalid_cases_never_nan():
+    k = jax.random.PRNGKey(0)
+    src = np.random.default_rng(0).normal(size=(50, 3)).astype(np.float32)
+    cases = {
+        "two valid": (src, src + 1, np.r_[np.ones(2, bool), np.zeros(48, bool)]),
+        "none valid": (src, src + 1, np.zeros(50, bool)),
+        "collinear": (np.outer(np.arange(50), [1, 2, 3]).astype(np.float32) * 0.01,
+                      np.outer(np.arange(50), [1, 2, 3]).astype(np.float32) * 0.01 + 1, np.ones(50, bool)),
+        "coincident": (np.zeros((50, 3), np.float32), np.ones((50, 3), np.float32), np.ones(50, bool)),
+    }
+    for name, (s, d, v) in cases.items():
+        r = pose.solve_pose(k, s, d, v)
+        assert not bool(r.valid), name
+        assert np.all(np.isfinite(np.asarray(r.T))), name
+        np.testing.assert_array_equal(np.asarray(r.T), np.eye(4))
+        assert int(r.num_inliers) == 0 and not np.asarray(r.inliers).any(), name
+
+
+def test_ransac_batched_matches_single():
+    p = [_problem(s, n=400, outlier_frac=0.4) for s in (5, 6)]
+    src = np.stack([q[0] for q in p])
+    dst = np.stack([q[1] for q in p])
+    res = pose.solve_pose(jax.random.PRNGKey(1), src, dst)
+    assert res.T.shape == (2, 4, 4) and res.valid.shape == (2,)
+    for b in range(2):
+        assert np.rad2deg(float(rotation_error(res.T[b, :3, :3], p[b][2].astype(np.float32)))) < 1.0
+
+
+def test_spectral_filter_ranks_inliers():
+    src, dst, _, _, inl = _problem(7, n=400, outlier_frac=0.5)
+    s = np.asarray(pose.spectral_filter(src, dst, np.ones(400, bool), sigma=0.01))
+    assert s[inl].mean() > 5 * s[~inl].mean()
+
+
+def test_one_trace_per_shape():
+    traces = []
+
+    def f(key, s, d, v):
+        traces.append(s.shape)
+        return pose.ransac(key, s, d, v, cfg=pose.RansacConfig(num_hypotheses=64))
+
+    jf = jax.jit(f)
+    for seed in range(3):
+        src, dst, *_ = _problem(seed, n=100)
+        jf(jax.random.PRNGKey(seed), src, dst, np.ones(100, bool))
+    src, dst, *_ = _problem(0, n=120)
+    jf(jax.random.PRNGKey(0), src, dst, np.ones(120, bool))
+    assert traces == [(100, 3), (120, 3)]
+
+
+def test_bad_input():
+    k = jax.random.PRNGKey(0)
+    x = np.zeros((10, 3), np.float32)
+    with pytest.raises(ValueError, match="src"):
+        pose.solve_pose(k, np.zeros((10, 2), np.float32), x)
+    with pytest.raises(ValueError, match="dst"):
+        pose.solve_pose(k, x, np.zeros((11, 3), np.float32))
+    with pytest.raises(ValueError, match="valid"):
+        pose.solve_pose(k, x, x, np.ones(9, bool))
+    with pytest.raises(ValueError, match="dtype"):
+        pose.solve_pose(k, np.zeros((10, 3), np.int32), x)
+    with pytest.raises(ValueError, match="inlier_threshold"):
+        pose.RansacConfig(inlier_threshold=0)
+    with pytest.raises(ValueError, match="prefilter"):
+        pose.RansacConfig(prefilter="pointdsc")

@@ -208,21 +208,23 @@ def crop_intrinsics(K: jax.Array, box: jax.Array, out_hw: tuple[int, int]) -> ja
 
     Args:
       K: ``[..., 3, 3]``.
-      box: ``[..., 4]`` crop ``(x0, y0, x1, y1)`` in pixels (continuous coordinates of the
-        crop's outer edges, pixel centres at integers as in :func:`backproject_points`).
+      box: ``[..., 4]`` crop ``(x0, y0, x1, y1)``: continuous coordinates of the crop's
+        outer edges in the source image, where source pixel ``j`` spans
+        ``[j - 0.5, j + 0.5]`` (pixel centres at integers, as in
+        :func:`backproject_points`); the whole image is ``(-0.5, -0.5, W - 0.5, H - 0.5)``.
       out_hw: output ``(H, W)``.
     Returns:
-      ``[..., 3, 3]`` such that a crop pixel ``(u', v')`` maps to the source pixel
-      ``u = x0 - 0.5 + (u' + 0.5) * (x1 - x0) / W`` (and likewise for ``v``).
+      ``[..., 3, 3]`` such that the centre of crop pixel ``(u', v')`` is the source point
+      ``u = x0 + (u' + 0.5) * (x1 - x0) / W`` (and likewise for ``v``).
     """
     K = jnp.asarray(K, jnp.float32)
     box = jnp.asarray(box, jnp.float32)
     H, W = out_hw
     sx = W / (box[..., 2] - box[..., 0])
     sy = H / (box[..., 3] - box[..., 1])
-    # u' = (u - x0 + 0.5) * sx - 0.5
+    # u' = (u - x0) * sx - 0.5
     A = jnp.zeros(K.shape, jnp.float32)
     A = A.at[..., 0, 0].set(sx).at[..., 1, 1].set(sy).at[..., 2, 2].set(1.0)
-    A = A.at[..., 0, 2].set((0.5 - box[..., 0]) * sx - 0.5)
-    A = A.at[..., 1, 2].set((0.5 - box[..., 1]) * sy - 0.5)
+    A = A.at[..., 0, 2].set(-box[..., 0] * sx - 0.5)
+    A = A.at[..., 1, 2].set(-box[..., 1] * sy - 0.5)
     return jnp.matmul(A, K)

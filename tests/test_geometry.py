@@ -92,7 +92,11 @@ def test_crop_intrinsics_maps_pixels():
     uv, _ = g.project(p, K)
     uvc, _ = g.project(p, Kc)
     s = 256 / 200.0
-    np.testing.assert_allclose(uvc[0], (uv[0] - box[:2] + 0.5) * s - 0.5, atol=1e-3)
+    # crop pixel k's centre is the source point x0 + (k + 0.5) / s  =>  k = (u - x0) s - 0.5
+    np.testing.assert_allclose(uvc[0], (uv[0] - box[:2]) * s - 0.5, atol=1e-3)
+    # the whole image at scale 1 is the identity
+    Kf = np.asarray(g.crop_intrinsics(K, np.array([-0.5, -0.5, 639.5, 479.5], np.float32), (480, 640)))
+    np.testing.assert_allclose(Kf, K, atol=1e-4)
 
 
 def test_jit_and_bad_intrinsics():

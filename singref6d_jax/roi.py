@@ -1,0 +1,113 @@
+"""Object ROI crops with static output size (jit-able, batched with ``vmap``).
+
+The paper matches inside ROI crops of the object resized to 256x256. A crop here is a
+square box around the mask's bounding box (enlarged by ``margin``), resampled to
+``out_hw``; the intrinsics are adjusted so that the crop is a proper pinhole image
+(:func:`singref6d_jax.geometry.crop_intrinsics`): back-projecting crop pixels with the crop
+``K`` gives the same camera-frame points as the full image.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from singref6d_jax.geometry import crop_intrinsics
+
+__all__ = ["Crop", "mask_box", "crop_view", "uncrop_points"]
+
+
+class Crop(NamedTuple):
+    """rgb ``[h, w, 3]`` float32 in [0, 255]; mask ``[h, w]`` bool; depth ``[h, w]`` (or
+    None); K ``[3, 3]``; box ``[4]`` (x0, y0, x1, y1) in source pixels; valid: the source
+    mask was non-empty."""
+    rgb: jax.Array
+    mask: jax.Array
+    depth: jax.Array | None
+    K: jax.Array
+    box: jax.Array
+    valid: jax.Array
+
+
+def mask_box(mask: jax.Array, margin: float = 0.1, square: bool = True):
+    """Square box (x0, y0, x1, y1) around the True pixels of ``mask`` ``[H, W]``.
+
+    Edges are continuous coordinates (pixel ``j`` spans ``[j - 0.5, j + 0.5]``); the box is
+    enlarged by ``margin`` of its side on each side and may extend past the image (those
+    crop pixels read as zeros). An empty mask gives the whole image and ``valid=False``.
+    """
+    H, W = mask.shape
+    rows = jnp.any(mask, axis=1)
+    cols = jnp.any(mask, axis=0)
+    valid = jnp.any(rows)
+    r = jnp.arange(H, dtype=jnp.float32)
+    c = jnp.arange(W, dtype=jnp.float32)
+    y0 = jnp.min(jnp.where(rows, r, H)) - 0.5
+    y1 = jnp.max(jnp.where(rows, r, -1)) + 0.5
+    x0 = jnp.min(jnp.where(cols, c, W)) - 0.5
+    x1 = jnp.max(jnp.where(cols, c, -1)) + 0.5
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    w, h = x1 - x0, y1 - y0
+    if square:
+        w = h = jnp.maximum(w, h)
+    w, h = w * (1 + 2 * margin), h * (1 + 2 * margin)
+    box = jnp.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
+    full = jnp.array([-0.5, -0.5, W - 0.5, H - 0.5], jnp.float32)
+    return jnp.where(valid, box, full), valid
+
+
+def _grid(box, out_hw):
+    h, w = out_hw
+    x0, y0, x1, y1 = box[0], box[1], box[2], box[3]
+    # centre of crop pixel k -> source coordinate (pixel centres at integers)
+    u = x0 + (jnp.arange(w, dtype=jnp.float32) + 0.5) * (x1 - x0) / w
+    v = y0 + (jnp.arange(h, dtype=jnp.float32) + 0.5) * (y1 - y0) / h
+    vv, uu = jnp.meshgrid(v, u, indexing="ij")
+    return uu, vv
+
+
+def _sample_bilinear(img, uu, vv):
+    coords = [vv.ravel(), uu.ravel()]
+    out = [jax.scipy.ndimage.map_coordinates(img[..., ch], coords, order=1, mode="constant",
+                                             cval=0.0) for ch in range(img.shape[-1])]
+    return jnp.stack(out, -1).reshape(uu.shape + (img.shape[-1],))
+
+
+def _sample_nearest(img, uu, vv):
+    H, W = img.shape[:2]
+    col = jnp.round(uu).astype(jnp.int32)
+    row = jnp.round(vv).astype(jnp.int32)
+    inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    val = img[jnp.clip(row, 0, H - 1), jnp.clip(col, 0, W - 1)]
+    return jnp.where(inside, val, jnp.zeros((), img.dtype))
+
+
+def crop_view(rgb, mask, K, depth=None, *, out_hw=(256, 256), margin: float = 0.1) -> Crop:
+    """Crop one view around its mask (unbatched; ``vmap`` for batches).
+
+    Args:
+      rgb: ``[H, W, 3]`` uint8 or float; mask: ``[H, W]`` bool; K: ``[3, 3]``;
+      depth: optional ``[H, W]`` metres (resampled nearest, so no depth mixing at edges).
+    Returns:
+      :class:`Crop`. RGB is bilinear, mask and depth nearest-neighbour.
+    """
+    mask = jnp.asarray(mask, bool)
+    box, valid = mask_box(mask, margin)
+    uu, vv = _grid(box, out_hw)
+    rgb_c = _sample_bilinear(jnp.asarray(rgb, jnp.float32), uu, vv)
+    mask_c = _sample_nearest(mask, uu, vv)
+    depth_c = None if depth is None else _sample_nearest(jnp.asarray(depth, jnp.float32), uu, vv)
+    K_c = crop_intrinsics(K, box, out_hw)
+    return Crop(rgb_c, mask_c, depth_c, K_c, box, valid)
+
+
+def uncrop_points(uv_crop: jax.Array, box: jax.Array, out_hw) -> jax.Array:
+    """Crop pixel coordinates ``[..., N, 2]`` -> source image pixel coordinates."""
+    h, w = out_hw
+    sx = (box[..., 2] - box[..., 0]) / w
+    sy = (box[..., 3] - box[..., 1]) / h
+    u = box[..., 0, None] + (uv_crop[..., 0] + 0.5) * sx[..., None]
+    v = box[..., 1, None] + (uv_crop[..., 1] + 0.5) * sy[..., None]
+    return jnp.stack([u, v], -1)

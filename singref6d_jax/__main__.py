@@ -1,0 +1,3 @@
+from singref6d_jax.cli import main
+
+raise SystemExit(main())

@@ -79,18 +79,82 @@ def test_nearer_surface_wins_and_behind_camera_is_empty():
     assert not render_depth(mesh, T, K, (H, W)).any()
 
 
+def _per_face_reference(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray,
+              hw: tuple[int, int], znear: float = 1e-3):
+    """Exact z-buffer of a triangle mesh given in camera coordinates.
+
+    Args:
+      vertices_cam: ``[V, 3]`` camera-frame vertices (metres).
+      faces: ``[F, 3]`` int vertex indices.
+      K: ``[3, 3]`` intrinsics. hw: ``(H, W)``.
+    Returns:
+      ``(depth, face_id)``: float64 ``[H, W]`` depth of the nearest surface at each pixel
+      centre (``inf`` where none) and int64 ``[H, W]`` face index (``-1`` where none).
+      Depth is perspective-correct (``1/z`` interpolated linearly in screen space), i.e. the
+      exact intersection of the pixel ray with the triangle's plane. Triangles with a vertex
+      closer than ``znear`` are skipped (no clipping).
+    """
+    H, W = (int(hw[0]), int(hw[1]))
+    V = np.asarray(vertices_cam, np.float64)
+    Fc = np.asarray(faces, np.int64)
+    K = np.asarray(K, np.float64)
+    depth = np.full((H, W), np.inf)
+    fid = np.full((H, W), -1, np.int64)
+    z = V[:, 2]
+    zs = np.where(z > znear, z, 1.0)
+    uv = (V @ K.T)[:, :2] / zs[:, None]
+    tri = uv[Fc]                       # [F, 3, 2]
+    tz = z[Fc]                         # [F, 3]
+    ok = np.all(tz > znear, axis=1)
+    lo = np.floor(tri.min(axis=1)).astype(np.int64) + 0
+    hi = np.ceil(tri.max(axis=1)).astype(np.int64)
+    ok &= (hi[:, 0] >= 0) & (lo[:, 0] <= W - 1) & (hi[:, 1] >= 0) & (lo[:, 1] <= H - 1)
+    for f in np.nonzero(ok)[0]:
+        x0, y0 = max(lo[f, 0], 0), max(lo[f, 1], 0)
+        x1, y1 = min(hi[f, 0], W - 1), min(hi[f, 1], H - 1)
+        if x1 < x0 or y1 < y0:
+            continue
+        (ax, ay), (bx, by), (cx, cy) = tri[f]
+        den = (by - cy) * (ax - cx) + (cx - bx) * (ay - cy)
+        if abs(den) < 1e-12:
+            continue
+        xs = np.arange(x0, x1 + 1, dtype=np.float64)
+        ys = np.arange(y0, y1 + 1, dtype=np.float64)[:, None]
+        w0 = ((by - cy) * (xs - cx) + (cx - bx) * (ys - cy)) / den
+        w1 = ((cy - ay) * (xs - cx) + (ax - cx) * (ys - cy)) / den
+        w2 = 1.0 - w0 - w1
+        eps = -1e-9
+        inside = (w0 >= eps) & (w1 >= eps) & (w2 >= eps)
+        if not inside.any():
+            continue
+        invz = w0 / tz[f, 0] + w1 / tz[f, 1] + w2 / tz[f, 2]
+        zz = np.where(inside & (invz > 0), 1.0 / np.where(invz > 0, invz, 1.0), np.inf)
+        sub = depth[y0:y1 + 1, x0:x1 + 1]
+        closer = zz < sub
+        sub[closer] = zz[closer]
+        fid[y0:y1 + 1, x0:x1 + 1][closer] = f
+    return depth, fid
+
+
 def test_agrees_with_independent_per_face_rasteriser():
     from singref6d_jax.data import synthetic as synth
+    from singref6d_jax.metrics.render import rasterize
 
     mesh = synth.make_object("mug")
     Ks = synth.default_intrinsics((48, 64))
     T = synth.look_at_pose(0.35, 20.0, 35.0).astype(np.float64)
     ours = render_depth(mesh, T, Ks, (48, 64))
     Vc = np.asarray(mesh.vertices) @ T[:3, :3].T + T[:3, 3]
-    theirs, _ = synth.rasterize(Vc, mesh.faces, Ks, (48, 64))
+    theirs, their_fid = _per_face_reference(Vc, mesh.faces, Ks, (48, 64))
     theirs = np.where(np.isfinite(theirs), theirs, 0.0)
     np.testing.assert_array_equal(ours > 0, theirs > 0)
     np.testing.assert_allclose(ours, theirs, atol=1e-6)
+    _, fid = rasterize(mesh, T, Ks, (48, 64))
+    same = fid == their_fid
+    # faces may differ only where two faces meet at exactly the same depth (shared edges)
+    assert same.mean() > 0.97
+    z_mine = np.where(fid >= 0, ours, 0)
+    assert np.allclose(z_mine[~same], theirs[~same], atol=1e-6)
 
 
 def test_depth_to_distance():

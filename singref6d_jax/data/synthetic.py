@@ -1,6 +1,7 @@
 """Synthetic RGB-D scenes of textured objects, rendered exactly (NumPy z-buffer).
 
-Everything here is host-side NumPy: it produces test and demo data, not traced code.
+Everything here is host-side NumPy: it produces test and demo data, not traced code. The
+z-buffer is :func:`singref6d_jax.metrics.render.rasterize` (also used by the VSD metric).
 
 A scene is one object mesh (a :class:`trimesh.Trimesh` in metres, centred at its bounding
 box centre) seen by a pinhole camera ``K`` at pose ``T_m2c`` (object -> camera), in front
@@ -38,7 +39,6 @@ __all__ = [
     "make_object",
     "default_intrinsics",
     "look_at_pose",
-    "rasterize",
     "render",
     "RenderedView",
     "ScenePair",
@@ -153,63 +153,6 @@ def _check_hw(hw) -> tuple[int, int]:
     return H, W
 
 
-def rasterize(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray,
-              hw: tuple[int, int], znear: float = 1e-3):
-    """Exact z-buffer of a triangle mesh given in camera coordinates.
-
-    Args:
-      vertices_cam: ``[V, 3]`` camera-frame vertices (metres).
-      faces: ``[F, 3]`` int vertex indices.
-      K: ``[3, 3]`` intrinsics. hw: ``(H, W)``.
-    Returns:
-      ``(depth, face_id)``: float64 ``[H, W]`` depth of the nearest surface at each pixel
-      centre (``inf`` where none) and int64 ``[H, W]`` face index (``-1`` where none).
-      Depth is perspective-correct (``1/z`` interpolated linearly in screen space), i.e. the
-      exact intersection of the pixel ray with the triangle's plane. Triangles with a vertex
-      closer than ``znear`` are skipped (no clipping).
-    """
-    H, W = _check_hw(hw)
-    V = np.asarray(vertices_cam, np.float64)
-    Fc = np.asarray(faces, np.int64)
-    K = np.asarray(K, np.float64)
-    depth = np.full((H, W), np.inf)
-    fid = np.full((H, W), -1, np.int64)
-    z = V[:, 2]
-    zs = np.where(z > znear, z, 1.0)
-    uv = (V @ K.T)[:, :2] / zs[:, None]
-    tri = uv[Fc]                       # [F, 3, 2]
-    tz = z[Fc]                         # [F, 3]
-    ok = np.all(tz > znear, axis=1)
-    lo = np.floor(tri.min(axis=1)).astype(np.int64) + 0
-    hi = np.ceil(tri.max(axis=1)).astype(np.int64)
-    ok &= (hi[:, 0] >= 0) & (lo[:, 0] <= W - 1) & (hi[:, 1] >= 0) & (lo[:, 1] <= H - 1)
-    for f in np.nonzero(ok)[0]:
-        x0, y0 = max(lo[f, 0], 0), max(lo[f, 1], 0)
-        x1, y1 = min(hi[f, 0], W - 1), min(hi[f, 1], H - 1)
-        if x1 < x0 or y1 < y0:
-            continue
-        (ax, ay), (bx, by), (cx, cy) = tri[f]
-        den = (by - cy) * (ax - cx) + (cx - bx) * (ay - cy)
-        if abs(den) < 1e-12:
-            continue
-        xs = np.arange(x0, x1 + 1, dtype=np.float64)
-        ys = np.arange(y0, y1 + 1, dtype=np.float64)[:, None]
-        w0 = ((by - cy) * (xs - cx) + (cx - bx) * (ys - cy)) / den
-        w1 = ((cy - ay) * (xs - cx) + (ax - cx) * (ys - cy)) / den
-        w2 = 1.0 - w0 - w1
-        eps = -1e-9
-        inside = (w0 >= eps) & (w1 >= eps) & (w2 >= eps)
-        if not inside.any():
-            continue
-        invz = w0 / tz[f, 0] + w1 / tz[f, 1] + w2 / tz[f, 2]
-        zz = np.where(inside & (invz > 0), 1.0 / np.where(invz > 0, invz, 1.0), np.inf)
-        sub = depth[y0:y1 + 1, x0:x1 + 1]
-        closer = zz < sub
-        sub[closer] = zz[closer]
-        fid[y0:y1 + 1, x0:x1 + 1][closer] = f
-    return depth, fid
-
-
 def _sample(tex: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Bilinear, wrapped sampling of ``tex`` at normalised coords (s, t) (any real)."""
     h, w = tex.shape[:2]
@@ -266,9 +209,10 @@ def render(mesh: trimesh.Trimesh, T_m2c: np.ndarray, K: np.ndarray, hw: tuple[in
         raise ValueError(f"background: got {background!r}, expected one of {BACKGROUNDS}")
     rng = np.random.default_rng(seed)
 
-    verts_obj = np.asarray(mesh.vertices, np.float64)
-    verts_cam = verts_obj @ T[:3, :3].T + T[:3, 3]
-    depth_obj, fid = rasterize(verts_cam, mesh.faces, Kf, (H, W))
+    from singref6d_jax.metrics.render import rasterize
+
+    verts_cam = np.asarray(mesh.vertices, np.float64) @ T[:3, :3].T + T[:3, 3]
+    depth_obj, fid = rasterize(mesh, T, Kf, (H, W))
     mask = fid >= 0
 
     if background_depth is None:

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["render_depth", "depth_to_distance", "mesh_arrays"]
+__all__ = ["rasterize", "render_depth", "depth_to_distance", "mesh_arrays"]
 
 
 def mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
@@ -104,6 +104,17 @@ def render_depth(mesh, T_m2c, K, hw, *, znear: float = 1e-3,
     Returns:
       float32 ``[H, W]`` depth in metres along the camera ``z`` axis, ``0`` = not covered.
     """
+    depth, _ = rasterize(mesh, T_m2c, K, hw, znear=znear, chunk=chunk)
+    return np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+
+
+def rasterize(mesh, T_m2c, K, hw, *, znear: float = 1e-3, chunk: int = 1 << 21):
+    """Z-buffer of ``mesh`` at ``T_m2c``: the nearest surface and its face at every pixel.
+
+    Same arguments as :func:`render_depth`. Returns ``(depth, face_id)``: float64
+    ``[H, W]`` metres (``inf`` = not covered) and int64 ``[H, W]`` index of the visible
+    face in ``mesh.faces`` (``-1`` = not covered).
+    """
     V, F = mesh_arrays(mesh)
     T = _check_pose(T_m2c)
     Kd = _check_K(K)
@@ -111,15 +122,18 @@ def render_depth(mesh, T_m2c, K, hw, *, znear: float = 1e-3,
     if not (np.isfinite(znear) and znear > 0):
         raise ValueError(f"znear: got {znear!r}, expected a positive distance in metres")
     zbuf = np.full(H * W, np.inf)
+    fid = np.full(H * W, -1, np.int64)
+    empty = (zbuf.reshape(H, W), fid.reshape(H, W))
     if F.shape[0] == 0:
-        return np.zeros((H, W), np.float32)
+        return empty
 
     Vc = V @ T[:3, :3].T + T[:3, 3]                       # camera frame
     tri = Vc[F]                                           # [F, 3, 3]
     front = np.all(tri[:, :, 2] > znear, axis=1)
+    face_index = np.nonzero(front)[0]
     tri = tri[front]
     if tri.shape[0] == 0:
-        return np.zeros((H, W), np.float32)
+        return empty
     uvw = tri @ Kd.T
     uv = uvw[..., :2] / uvw[..., 2:3]                     # [F, 3, 2] pixel coordinates
 
@@ -142,7 +156,7 @@ def render_depth(mesh, T_m2c, K, hw, *, znear: float = 1e-3,
     keep = (bw > 0) & (bh > 0) & (np.abs(area) > 1e-12)
     idx = np.nonzero(keep)[0]
     if idx.size == 0:
-        return np.zeros((H, W), np.float32)
+        return empty
     counts = (bw * bh)[idx]
 
     Kinv = np.linalg.inv(Kd)
@@ -187,9 +201,18 @@ def render_depth(mesh, T_m2c, K, hw, *, znear: float = 1e-3,
         ok = np.abs(den) > 1e-300
         z = np.where(ok, c[f] / np.where(ok, den, 1.0), np.inf) * dz
         z = np.where(z > 0, z, np.inf)
-        np.minimum.at(zbuf, py * W + px, z)
-    out = np.where(np.isfinite(zbuf), zbuf, 0.0).reshape(H, W)
-    return out.astype(np.float32)
+        # nearest candidate per pixel within the chunk, then against the z-buffer
+        pix = py * W + px
+        order = np.lexsort((z, pix))
+        pix, z, f = pix[order], z[order], f[order]
+        first = np.r_[True, pix[1:] != pix[:-1]]
+        pix, z, f = pix[first], z[first], f[first]
+        better = z < zbuf[pix]
+        zbuf[pix[better]] = z[better]
+        fid[pix[better]] = face_index[f[better]]
+    return zbuf.reshape(H, W), fid.reshape(H, W)
+
+
 
 
 def depth_to_distance(depth, K) -> np.ndarray:

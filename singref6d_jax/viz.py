@@ -2,6 +2,8 @@
 
 Host-side helpers; inputs are NumPy (or JAX) arrays in the package conventions
 (RGB uint8 ``[H, W, 3]``, depth metres, ``(u, v)`` pixels, ``T_m2c`` 4x4, ``K`` 3x3).
+Drawing functions take a matplotlib ``Axes`` (works inline in notebooks); the ``save_*`` /
+``*_figure`` functions build a standalone ``Figure`` (no pyplot, no display needed).
 """
 
 from __future__ import annotations
@@ -9,10 +11,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import numpy as np
+from matplotlib.figure import Figure
 
 __all__ = ["box_corners", "project_box", "show_depth", "draw_matches", "pose_figure",
            "save_depth_png"]
@@ -66,12 +66,11 @@ def show_depth(ax, depth, title="depth", vmin=None, vmax=None, cmap="turbo"):
 
 def save_depth_png(path, depth, title="depth"):
     """Write a depth colour map with its scale bar to ``path``."""
-    fig, ax = plt.subplots(figsize=(6, 4.5))
-    show_depth(ax, depth, title)
+    fig = Figure(figsize=(6, 4.5))
+    show_depth(fig.add_subplot(1, 1, 1), depth, title)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 def draw_matches(ax, img0, img1, kpts0, kpts1, valid, inliers=None, max_lines=300, title=None):
@@ -101,7 +100,7 @@ def pose_figure(path, query_rgb, ref_rgb, kpts0, kpts1, valid, inliers, bounds, 
     """The demo figure: matches (top), query with ground-truth (green) vs estimated
     (magenta) projected 3-D boxes, and optionally the query depth map. Saved to ``path``."""
     ncols = 3 if depth_query is not None else 2
-    fig = plt.figure(figsize=(5 * ncols, 8))
+    fig = Figure(figsize=(5 * ncols, 8))
     ax0 = fig.add_subplot(2, 1, 1)
     draw_matches(ax0, query_rgb, ref_rgb, kpts0, kpts1, valid, inliers)
     ax1 = fig.add_subplot(2, ncols, ncols + 1)
@@ -122,4 +121,3 @@ def pose_figure(path, query_rgb, ref_rgb, kpts0, kpts1, valid, inliers, bounds, 
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=90)
-    plt.close(fig)

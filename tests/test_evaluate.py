@@ -1,0 +1,343 @@
+"""Evaluation (singref6d_jax.evaluate): synthetic pairs end to end through infer (oracle depth
++ SIFT), the BOP results CSV, summaries, viewpoint bins, the viewpoint-gap preset, failure
+counting, and a run on a small BOP tree written here in the real on-disk format."""
+
+import csv
+import json
+import math
+import os
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from singref6d_jax import evaluate as ev
+from singref6d_jax.data import synthetic as synth
+from singref6d_jax.data.base import DatasetError
+from singref6d_jax.data.pairs import load_pairs
+from singref6d_jax.pipeline import PipelineConfig, infer
+
+HW = (160, 208)
+BATCH = 3
+CFG = PipelineConfig(depth="oracle", matcher="sift")
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def _csv_rows(path):
+    with open(path, newline="") as f:
+        return list(csv.reader(f))
+
+
+def _spec(i, kind, angle, axis="z"):
+    return ev.SyntheticPairSpec(index=i, kind=kind, axis=ev._unit_axis(axis), angle_deg=angle,
+                                azimuth_deg=40.0, elevation_deg=35.0, texture="astronaut",
+                                query_background="grass", ref_background="brick", seed=i)
+
+
+def _cam_centre(T):
+    T = np.asarray(T, np.float64)
+    return -T[:3, :3].T @ T[:3, 3]
+
+
+# ---------------------------------------------------------------- synthetic end to end
+def test_synthetic_end_to_end_csv_summary_bins_and_failures(tmp_path):
+    # one pair per viewpoint bin (angles chosen by hand), pair 2 forced to fail
+    specs = [_spec(0, "box", 10.0), _spec(1, "mug", 55.0, "x"), _spec(2, "box", 100.0),
+             _spec(3, "cylinder", 170.0, (1.0, 1.0, 0.0))]
+    plist = tmp_path / "specs.json"
+    ev.save_specs(str(plist), specs)
+    fail_idx = 2
+
+    calls = []
+
+    def wrapped(params, batch, config):
+        out = dict(infer(params, batch, config))
+        # pair 2 is the third sample of the first batch (batch size 3)
+        if batch["query_rgb"].shape[0] == BATCH and len(calls) in (0, 1):
+            v = np.array(out["valid"])
+            v[fail_idx] = False
+            T = np.array(out["T_query"])
+            T[fail_idx] = batch["T_ref"][fail_idx]
+            out["valid"], out["T_query"] = v, T
+        calls.append((batch, out))
+        return out
+
+    out_dir = tmp_path / "out"
+    doc = ev.run("synthetic", out=str(out_dir), pair_list=str(plist), config=CFG, hw=HW,
+                 batch_size=BATCH, progress=False, verbose=False, infer_fn=wrapped)
+
+    # 4 pairs -> batches of 3 + 1 (padded to 3); plus one untimed warm-up call
+    assert len(calls) == 3
+    timed = [calls[1], calls[2]]
+    est_T = np.concatenate([np.asarray(timed[0][1]["T_query"]),
+                            np.asarray(timed[1][1]["T_query"])[:1]])
+    est_valid = np.concatenate([np.asarray(timed[0][1]["valid"]),
+                                np.asarray(timed[1][1]["valid"])[:1]])
+    assert not est_valid[fail_idx]
+
+    c = doc["counts"]
+    assert c["attempted"] == 4 and c["valid"] + c["failed"] == 4
+    assert c["failed"] == int((~est_valid).sum()) >= 1
+    assert doc["overall"]["count"] == 4 and doc["overall"]["valid_count"] == c["valid"]
+
+    # --- BOP CSV: header, valid estimates only, R / t (mm) equal infer's output
+    rows = _csv_rows(doc["files"]["bop_csv"])
+    assert rows[0] == ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
+    body = rows[1:]
+    assert len(body) == int(est_valid.sum()) == c["bop_csv_rows"]
+    kinds = [s.kind for s in specs]
+    written = {int(r[0]): r for r in body}
+    assert fail_idx not in written
+    for i in np.nonzero(est_valid)[0]:
+        r = written[int(i)]
+        assert int(r[1]) == 0 and int(r[2]) == synth.OBJECT_KINDS.index(kinds[i]) + 1
+        R = np.array([float(x) for x in r[4].split(" ")])
+        t = np.array([float(x) for x in r[5].split(" ")])
+        assert R.shape == (9,) and t.shape == (3,)
+        np.testing.assert_allclose(R.reshape(3, 3), est_T[i, :3, :3], atol=1e-6)
+        np.testing.assert_allclose(t, est_T[i, :3, 3] * 1000.0, atol=1e-3)
+        assert 0.0 <= float(r[3]) <= 1.0 and float(r[6]) > 0.0
+    back = ev.read_bop_csv(doc["files"]["bop_csv"])
+    assert len(back) == len(body)
+
+    # --- every attempted pair is in per_pair.csv, failures included
+    pp = _csv_rows(doc["files"]["per_pair_csv"])
+    head, prow = pp[0], pp[1:]
+    assert len(prow) == 4
+    col = {k: head.index(k) for k in ("pair", "valid", "bin", "geodesic_deg", "re_deg")}
+    assert [int(r[col["valid"]]) for r in prow] == est_valid.astype(int).tolist()
+    assert prow[fail_idx][col["re_deg"]] == "inf"
+    jl = [json.loads(x) for x in open(doc["files"]["per_pair_jsonl"])]
+    assert len(jl) == 4 and jl[fail_idx]["valid"] is False and jl[fail_idx]["mssd"] is None
+
+    # --- bins and geodesic distances, computed here from the specs and the GT poses
+    for r, s in zip(prow, specs):
+        assert int(r[col["bin"]]) == int(s.angle_deg // 45)
+        assert float(r[col["geodesic_deg"]]) == pytest.approx(s.angle_deg, abs=1e-3)
+    assert [b["count"] for b in doc["by_bin"].values()] == [1, 1, 1, 1]
+
+    # --- summary fields: recalls in [0, 1], AR = mean of the three
+    o = doc["overall"]
+    for k in ("ar", "ar_vsd", "ar_mssd", "ar_mspd", "add_0.1d"):
+        assert 0.0 <= o[k] <= 1.0
+    assert o["ar"] == pytest.approx((o["ar_vsd"] + o["ar_mssd"] + o["ar_mspd"]) / 3)
+    # the 10 degree pair is easy for SIFT with exact depth: accurate, counted correct
+    assert est_valid[0]
+    e0 = jl[0]
+    assert math.degrees(e0["re"]) < 3.0 and e0["mssd"] < 0.05 * e0["diameter"]
+    assert o["ar_mssd"] >= 0.25 - 1e-9        # at least that pair at every threshold
+    saved = json.loads((out_dir / "summary.json").read_text())
+    assert saved["counts"] == doc["counts"]
+    md = (out_dir / "summary.md").read_text()
+    assert "| Matcher | Depth | AR | VSD | MSSD | MSPD | ADD |" in md
+    assert "| SIFT | Manual (GT) |" in md and "[3pi/4, pi]" in md
+    assert (out_dir / "recall_curves.png").read_bytes()[:8] == PNG
+    # the pair list written is the one given
+    assert [s.to_json() for s in ev.load_specs(doc["files"]["pairs"])] == \
+        [s.to_json() for s in specs]
+
+
+def test_viewpoint_gap_preset(tmp_path):
+    doc = ev.run("synthetic", out=str(tmp_path), preset="viewpoint-gap", n_pairs=1,
+                 angles=(20.0, 90.0), config=CFG, hw=HW, batch_size=BATCH, progress=False,
+                 verbose=False)
+    assert doc["counts"]["attempted"] == 4
+    g = json.loads((tmp_path / "viewpoint_gap.json").read_text())
+    assert g["axes"] == ["x", "z"] and g["angles"] == [20.0, 90.0]
+    for ax in ("x", "z"):
+        assert sorted(g["cells"][ax]) == ["20", "90"]
+        assert all(c["count"] == 1 for c in g["cells"][ax].values())
+    md = (tmp_path / "viewpoint_gap.md").read_text().splitlines()
+    tab = [ln for ln in md if ln.startswith("| X |") or ln.startswith("| Z |")]
+    assert len(tab) == 4                      # AR/ADD table + median-error table
+    assert len(tab[0].strip("|").split("|")) == 1 + 2 * 2
+    assert (tmp_path / "viewpoint_gap.png").read_bytes()[:8] == PNG
+    # the paper's set-up: the query camera is the reference camera rotated about the
+    # world (object) axis through the object; checked on the written GT poses
+    jl = [json.loads(x) for x in open(tmp_path / "per_pair.jsonl")]
+    specs = ev.load_specs(str(tmp_path / "pairs.json"))
+    for rec, s in zip(jl, specs):
+        assert rec["tag_axis"] == s.axis_name
+        Tq = np.asarray(rec["T_gt"])
+        Tr = synth.look_at_pose(s.distance, s.azimuth_deg, s.elevation_deg, s.roll_deg)
+        rot = Rotation.from_rotvec(math.radians(s.angle_deg) * np.eye(3)["xyz".index(
+            s.axis_name)]).as_matrix()
+        np.testing.assert_allclose(_cam_centre(Tq), rot @ _cam_centre(Tr), atol=1e-5)
+        assert math.degrees(rec["geodesic_rad"]) == pytest.approx(s.angle_deg, abs=1e-3)
+        # reference camera near the (1, 1, 1) direction
+        d = _cam_centre(Tr) / np.linalg.norm(_cam_centre(Tr))
+        assert math.degrees(math.acos(np.clip(d @ np.ones(3) / math.sqrt(3), -1, 1))) < 12
+
+
+# -------------------------------------------------------------------------- BOP tree
+def _write_bop(root, hw=HW):
+    """Two scenes (different background and brightness, as Toyota-Light's lighting) with
+    two views each of obj 1 (the synthetic box, exported in mm) with a 180-degree
+    symmetry about z in models_info."""
+    mesh = synth.make_object("box")
+    K = synth.default_intrinsics(hw)
+    os.makedirs(root / "models")
+    mm = mesh.copy()
+    mm.vertices = mm.vertices * 1000.0
+    mm.export(str(root / "models" / "obj_000001.ply"))
+    sym = np.eye(4)
+    sym[:3, :3] = Rotation.from_rotvec([0, 0, math.pi]).as_matrix()
+    info = {"1": {"diameter": 155.0, "symmetries_discrete": [sym.reshape(-1).tolist()]}}
+    (root / "models" / "models_info.json").write_text(json.dumps(info))
+    truth = {}
+    for s, (bg, gain) in enumerate((("grass", 1.0), ("brick", 0.8)), start=1):
+        sd = root / "test" / f"{s:06d}"
+        for sub in ("rgb", "depth", "mask_visib"):
+            os.makedirs(sd / sub)
+        cams, gts, infos = {}, {}, {}
+        for im in range(2):
+            T = synth.look_at_pose(0.45, 30.0 + 8 * s + 5 * im, 35.0 - 4 * im, 3.0 * s)
+            v = synth.render(mesh, T, K, hw, background=bg, gain=gain, seed=10 * s + im)
+            assert cv2.imwrite(str(sd / "rgb" / f"{im:06d}.png"),
+                               cv2.cvtColor(v.rgb, cv2.COLOR_RGB2BGR))
+            assert cv2.imwrite(str(sd / "depth" / f"{im:06d}.png"),
+                               np.round(v.depth * 1000.0 / 0.1).astype(np.uint16))
+            assert cv2.imwrite(str(sd / "mask_visib" / f"{im:06d}_000000.png"),
+                               v.mask.astype(np.uint8) * 255)
+            cams[str(im)] = {"cam_K": K.astype(float).reshape(-1).tolist(), "depth_scale": 0.1}
+            T64 = np.asarray(T, np.float64)
+            gts[str(im)] = [{"obj_id": 1, "cam_R_m2c": T64[:3, :3].reshape(-1).tolist(),
+                             "cam_t_m2c": (T64[:3, 3] * 1000.0).tolist()}]
+            infos[str(im)] = [{"visib_fract": 1.0, "bbox_visib": [0, 0, 1, 1]}]
+            truth[(s, im)] = T64
+        (sd / "scene_camera.json").write_text(json.dumps(cams))
+        (sd / "scene_gt.json").write_text(json.dumps(gts))
+        (sd / "scene_gt_info.json").write_text(json.dumps(infos))
+    return truth
+
+
+def test_bop_tree_run_and_stale_pair_list(tmp_path):
+    root = tmp_path / "tyol"
+    truth = _write_bop(root)
+    out = tmp_path / "out"
+    doc = ev.run("bop", root=str(root), out=str(out), n_pairs=4, seed=3, config=CFG,
+                 batch_size=BATCH, progress=False, verbose=False)
+    assert doc["counts"]["attempted"] == 4 == doc["pair_stats"]["built"]
+    jl = [json.loads(x) for x in open(out / "per_pair.jsonl")]
+    pairs = load_pairs(doc["files"]["pairs"]).pairs
+    assert len(jl) == len(pairs) == 4
+    for rec, p in zip(jl, pairs):
+        assert (rec["scene_id"], rec["im_id"]) == (p.query.scene_id, p.query.im_id)
+        assert rec["ref_scene_id"] != rec["scene_id"]          # different scene/lighting
+        np.testing.assert_allclose(rec["T_gt"], truth[(p.query.scene_id, p.query.im_id)],
+                                   atol=1e-6)                   # mm -> m by the loader
+        assert rec["diameter"] == pytest.approx(0.155) and rec["symmetric"] is True
+        if rec["valid"]:
+            assert rec["add_0.1d"] == rec["adds"] <= rec["add"] + 1e-12
+    rows = _csv_rows(doc["files"]["bop_csv"])[1:]
+    assert len(rows) == doc["counts"]["valid"]
+    assert all(int(r[2]) == 1 and int(r[0]) in (1, 2) for r in rows)
+    assert list(doc["by_object"]) == ["1"]
+    # the easy pairs (<= ~20 deg apart, exact depth) are solved
+    assert doc["counts"]["valid"] >= 3 and doc["overall"]["ar"] > 0.5
+
+    # a pair list that names an image not in the dataset is rejected, naming the pair
+    d = json.loads(open(doc["files"]["pairs"]).read())
+    d["pairs"][1]["ref"]["im_id"] = 9
+    bad = tmp_path / "bad_pairs.json"
+    bad.write_text(json.dumps(d))
+    with pytest.raises(DatasetError, match=r"pairs\[1\]\.ref.*image 9"):
+        ev.open_pairs("bop", root=str(root), pair_list=str(bad))
+
+
+# ------------------------------------------------------------------ small unit checks
+def _sample(i, hw):
+    z = np.zeros(hw, np.float32)
+    return ev.EvalSample(index=i, scene_id=i, im_id=0, obj_id=1, ref_key=(i, 1, 0),
+                         query_rgb=np.full(hw + (3,), i, np.uint8), query_mask=z > 0,
+                         query_depth=z, K_query=np.eye(3, dtype=np.float32),
+                         T_gt=np.eye(4, dtype=np.float32), ref_rgb=np.zeros(hw + (3,), np.uint8),
+                         ref_mask=z > 0, ref_depth=z, K_ref=np.eye(3, dtype=np.float32),
+                         T_ref=np.eye(4, dtype=np.float32), geodesic=0.0, bin=0)
+
+
+def test_make_batches_groups_by_shape_and_pads():
+    ss = [_sample(0, (32, 40)), _sample(1, (32, 40)), _sample(2, (32, 40)),
+          _sample(3, (48, 40)), _sample(4, (32, 40))]
+    got = list(ev.make_batches(ss, 2))
+    assert [[s.index for s in g] for g, _ in got] == [[0, 1], [2], [3], [4]]
+    for g, b in got:
+        assert b["query_rgb"].shape[0] == 2
+        assert b["query_rgb"].shape[1:3] == g[0].query_rgb.shape[:2]
+    b = got[1][1]                                    # [2] padded with itself
+    assert (b["query_rgb"][1] == 2).all() and (b["query_rgb"][0] == 2).all()
+    with pytest.raises(ValueError, match="batch_size"):
+        list(ev.make_batches(ss, 0))
+
+
+def test_pipeline_from_args_loads_weights_lazily(tmp_path):
+    calls = []
+
+    def fake_load(**kw):
+        calls.append(kw)
+        return {"depth": {}, "scaler": {}}, {"depth_model": "cfg-from-sidecar"}
+
+    cfg, params = ev.pipeline_from_args("oracle", "sift", load_params=fake_load)
+    assert params is None and calls == [] and (cfg.depth, cfg.matcher) == ("oracle", "sift")
+    with pytest.raises(ValueError, match="depth_weights.*--depth-weights"):
+        ev.pipeline_from_args("learned", "sift", load_params=fake_load)
+    w = tmp_path / "d.npz"
+    w.write_bytes(b"x")
+    with pytest.raises(ValueError, match="scaler_ckpt.*does not exist"):
+        ev.pipeline_from_args("learned", "sift", depth_weights=str(w),
+                              scaler_ckpt=str(tmp_path / "nope"), load_params=fake_load)
+    cfg, params = ev.pipeline_from_args("learned", "sift", depth_weights=str(w),
+                                        scaler_ckpt=str(tmp_path), load_params=fake_load)
+    assert calls == [{"depth_weights": str(w), "scaler_ckpt": str(tmp_path),
+                      "loftr_weights": None}]
+    assert cfg.depth == "learned" and cfg.depth_model == "cfg-from-sidecar"
+    assert params == {"depth": {}, "scaler": {}}
+
+
+def test_bad_arguments_and_files(tmp_path):
+    with pytest.raises(ValueError, match="preset"):
+        ev.open_pairs("bop", root=str(tmp_path), preset="viewpoint-gap")
+    with pytest.raises(ValueError, match="root"):
+        ev.open_pairs("synthetic", root=str(tmp_path))
+    with pytest.raises(ValueError, match="dataset"):
+        ev.open_pairs("kitti")
+    with pytest.raises(ValueError, match="angles"):
+        ev.viewpoint_gap_specs(1, angles=(0.0,))
+    p = tmp_path / "specs.json"
+    ev.save_specs(str(p), [_spec(0, "box", 10.0)])
+    d = json.loads(p.read_text())
+    del d["pairs"][0]["angle_deg"]
+    p.write_text(json.dumps(d))
+    with pytest.raises(DatasetError, match="pairs\\[0\\].*angle_deg"):
+        ev.load_specs(str(p))
+    c = tmp_path / "r.csv"
+    c.write_text("scene_id,im_id,obj_id,score,R,t\n")
+    with pytest.raises(ValueError, match="header"):
+        ev.read_bop_csv(str(c))
+    c.write_text("scene_id,im_id,obj_id,score,R,t,time\n1,0,1,0.5,1 0 0 0 1 0 0 0,0 0 1,0.1\n")
+    with pytest.raises(ValueError, match="line 2.*R has 8"):
+        ev.read_bop_csv(str(c))
+
+
+def test_command_line(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "evaluate.py"
+    r = subprocess.run([sys.executable, str(script), "--help"], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    for flag in ("--dataset", "--root", "--pairs", "--depth", "--matcher", "--preset",
+                 "--pair-list", "--depth-weights", "--scaler-ckpt", "--loftr-weights"):
+        assert flag in r.stdout
+    doc = ev.main(["--dataset", "synthetic", "--pairs", "2", "--seed", "5", "--size",
+                   str(HW[0]), str(HW[1]), "--batch-size", str(BATCH), "--out",
+                   str(tmp_path / "cli"), "--no-progress"])
+    assert doc["counts"]["attempted"] == 2 and doc["seed"] == 5
+    assert doc["setting"] == {"matcher": "sift", "depth": "oracle", "depth_prior": False,
+                              "crop_size": 256}
+    assert (tmp_path / "cli" / "singref6dsiftoracle_synthetic-test.csv").exists()
+    with pytest.raises(ValueError, match="loftr_weights"):
+        ev.main(["--matcher", "loftr", "--out", str(tmp_path / "x")])

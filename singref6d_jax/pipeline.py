@@ -173,7 +173,7 @@ def _predict_depth(params, crop, raw_depth, cfg: PipelineConfig):
     whether the raw-depth prior was used."""
     from singref6d_jax.models import singref_depth
 
-    rgb = jnp.clip(jnp.round(crop.rgb), 0, 255)
+    rgb = jnp.clip(crop.rgb / 255.0, 0.0, 1.0)
     depth, prior_used = singref_depth.predict_depth_traced(
         {"depth": params["depth"], "scaler": params["scaler"]}, cfg.depth_model, rgb,
         depth_prior=raw_depth if cfg.depth_prior else None)

@@ -1,0 +1,480 @@
+"""Property tests of singref6d_jax.losses (hypothesis), eager and jitted, plus NumPy
+transcriptions of every formula and x64 gradient checks."""
+
+from __future__ import annotations
+
+import collections
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from jax.test_util import check_grads
+
+from singref6d_jax import losses as L
+
+jax.config.update("jax_default_matmul_precision", "highest")
+
+SETTINGS = settings(max_examples=12, deadline=None, derandomize=True)
+SHAPES = [(1, 6, 7), (2, 8, 5)]
+
+# ------------------------------------------------------------------ jitted, trace-counted
+
+TRACES: collections.Counter = collections.Counter()
+
+
+def _counted_jit(name, fn):
+    def traced(*args):
+        TRACES[(name, tuple(np.shape(a) for a in args))] += 1
+        return fn(*args)
+    return jax.jit(traced)
+
+
+def _as_fn(name, fn):
+    """(eager, jitted) versions of a loss taking positional arrays."""
+    return fn, _counted_jit(name, fn)
+
+
+CFG = L.DepthLossConfig()
+LOSSES = {
+    "ssi": lambda p, g, v, img, K: L.ssi_loss(p, g, v),
+    "reg": lambda p, g, v, img, K: L.gradient_reg_loss(p, g, v, scales=4),
+    "berhu": lambda p, g, v, img, K: L.berhu_loss(p, g, v, c_frac=0.1),
+    "global": lambda p, g, v, img, K: L.global_loss(p, g, v),
+    "scale": lambda p, g, v, img, K: L.scale_loss(p, g, v, eta=0.2),
+    "edge": lambda p, g, v, img, K: L.edge_loss(p, g, v, img, sigma=1.0),
+    "norm": lambda p, g, v, img, K: L.normal_loss(p, g, v, K, lam=1.0),
+    "total": lambda p, g, v, img, K: L.total_depth_loss(p, g, v, None, img, K, CFG)[0],
+}
+FNS = {name: _as_fn(name, f) for name, f in LOSSES.items()}
+
+
+def _both(name, *args):
+    """Evaluate eagerly and jitted; check they agree and that the jit traced once."""
+    eager, jitted = FNS[name]
+    a = float(eager(*args))
+    b = float(jitted(*args))
+    key = (name, tuple(np.shape(x) for x in args))
+    assert TRACES[key] == 1, f"{name} traced {TRACES[key]} times for shapes {key[1]}"
+    np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-6)
+    return a
+
+
+# ------------------------------------------------------------------ inputs
+
+
+@st.composite
+def cases(draw, min_valid=0.25, shapes=tuple(SHAPES)):
+    shape = draw(st.sampled_from(shapes))
+    seed = draw(st.integers(0, 2 ** 31 - 1))
+    rng = np.random.default_rng(seed)
+    B, H, W = shape
+    gt = rng.uniform(0.5, 3.0, shape)
+    pred = gt + rng.normal(0.0, 0.3, shape)
+    valid = rng.uniform(size=shape) > min_valid
+    image = rng.uniform(size=shape + (3,))
+    f = rng.uniform(5.0, 20.0, B)
+    K = np.zeros((B, 3, 3))
+    K[:, 0, 0] = f
+    K[:, 1, 1] = f * rng.uniform(0.9, 1.1, B)
+    K[:, 0, 2] = W / 2 + rng.uniform(-1, 1, B)
+    K[:, 1, 2] = H / 2 + rng.uniform(-1, 1, B)
+    K[:, 2, 2] = 1.0
+    return {"pred": pred.astype(np.float32), "gt": gt.astype(np.float32), "valid": valid,
+            "image": image.astype(np.float32), "K": K.astype(np.float32), "rng": rng}
+
+
+def _args(c, pred=None, valid=None):
+    return (c["pred"] if pred is None else pred, c["gt"],
+            c["valid"] if valid is None else valid, c["image"], c["K"])
+
+
+# ------------------------------------------------------------------ NumPy transcriptions
+
+
+def np_ssi(p, g, m):
+    sse, cnt, st_ = 0.0, 0, []
+    for b in range(p.shape[0]):
+        pb, gb = p[b][m[b]].astype(np.float64), g[b][m[b]].astype(np.float64)
+        if pb.size >= 2 and np.ptp(pb) > 0:
+            A = np.stack([pb, np.ones_like(pb)], 1)
+            s, t = np.linalg.solve(A.T @ A, A.T @ gb)
+        else:
+            s, t = 0.0, (gb.mean() if gb.size else 0.0)
+        st_.append((s, t))
+        sse += np.sum((s * pb + t - gb) ** 2)
+        cnt += pb.size
+    return (sse / (2 * cnt) if cnt else 0.0), st_
+
+
+def np_reg(p, g, m, K=4):
+    total = 0.0
+    r = (p.astype(np.float64) - g) * m
+    for k in range(K):
+        s = 2 ** k
+        rk, mk = r[:, ::s, ::s], m[:, ::s, ::s]
+        acc = 0.0
+        for b in range(rk.shape[0]):
+            for i in range(rk.shape[1]):
+                for j in range(rk.shape[2]):
+                    if j + 1 < rk.shape[2] and mk[b, i, j] and mk[b, i, j + 1]:
+                        acc += abs(rk[b, i, j + 1] - rk[b, i, j])
+                    if i + 1 < rk.shape[1] and mk[b, i, j] and mk[b, i + 1, j]:
+                        acc += abs(rk[b, i + 1, j] - rk[b, i, j])
+        n = mk.sum()
+        total += acc / n if n else 0.0
+    return total
+
+
+def np_berhu(p, g, m, frac=0.1):
+    acc, cnt = 0.0, 0
+    for b in range(p.shape[0]):
+        e = np.abs(g[b].astype(np.float64) - p[b])[m[b]]
+        if e.size == 0:
+            continue
+        c = frac * e.max()
+        for x in e:
+            acc += x if (x <= c or c == 0) else (x * x + c * c) / (2 * c)
+        cnt += e.size
+    return acc / cnt if cnt else 0.0
+
+
+def np_scale(p, g, m, eta=0.2):
+    e = (p.astype(np.float64) - g)[m]
+    return float(np.mean(e ** 2 / (1 + eta * np.abs(e)))) if e.size else 0.0
+
+
+def np_edge(p, g, m, img, sigma=1.0):
+    grey = img.astype(np.float64).mean(-1)
+    e = p.astype(np.float64) - g
+    acc, cnt = 0.0, 0
+    B, H, W = p.shape
+    for b in range(B):
+        for i in range(H - 1):
+            for j in range(W - 1):
+                if not (m[b, i, j] and m[b, i, j + 1] and m[b, i + 1, j]):
+                    continue
+                ix = grey[b, i, j + 1] - grey[b, i, j]
+                iy = grey[b, i + 1, j] - grey[b, i, j]
+                ex = e[b, i, j + 1] - e[b, i, j]
+                ey = e[b, i + 1, j] - e[b, i, j]
+                acc += np.exp(-sigma * np.hypot(ix, iy)) * (ex ** 2 + ey ** 2)
+                cnt += 1
+    return acc / cnt if cnt else 0.0
+
+
+def np_normal(p, g, m, K, lam=1.0):
+    B, H, W = p.shape
+    acc, cnt = 0.0, 0
+    for b in range(B):
+        Kinv = np.linalg.inv(K[b].astype(np.float64))
+
+        def P(d, i, j):
+            return d[b, i, j] * (Kinv @ np.array([j, i, 1.0]))
+
+        for i in range(H - 1):
+            for j in range(W - 1):
+                if not (m[b, i, j] and m[b, i, j + 1] and m[b, i + 1, j]):
+                    continue
+                n1 = np.cross(P(p, i, j + 1) - P(p, i, j), P(p, i + 1, j) - P(p, i, j))
+                n2 = np.cross(P(g, i, j + 1) - P(g, i, j), P(g, i + 1, j) - P(g, i, j))
+                if np.linalg.norm(n1) == 0 or np.linalg.norm(n2) == 0:
+                    continue
+                cos = n1 @ n2 / (np.linalg.norm(n1) * np.linalg.norm(n2))
+                gg = np.hypot(g[b, i, j + 1] - g[b, i, j], g[b, i + 1, j] - g[b, i, j])
+                acc += np.exp(-lam * gg) * (1 - cos)
+                cnt += 1
+    return acc / cnt if cnt else 0.0
+
+
+def np_global(p, g, m, w_reg=0.5, alpha=0.9):
+    ssi, st_ = np_ssi(p, g, m)
+    aligned = np.stack([s * p[b].astype(np.float64) + t for b, (s, t) in enumerate(st_)])
+    return ssi + w_reg * np_reg(aligned, g, m) + alpha * np_berhu(p, g, m)
+
+
+def np_total(p, g, m, img, K):
+    return (np_global(p, g, m) + 1.0 * np_scale(p, g, m) + 0.7 * np_edge(p, g, m, img)
+            + 0.6 * np_normal(p, g, m, K))
+
+
+NP = {
+    "ssi": lambda p, g, m, img, K: np_ssi(p, g, m)[0],
+    "reg": lambda p, g, m, img, K: np_reg(p, g, m),
+    "berhu": lambda p, g, m, img, K: np_berhu(p, g, m),
+    "global": lambda p, g, m, img, K: np_global(p, g, m),
+    "scale": lambda p, g, m, img, K: np_scale(p, g, m),
+    "edge": lambda p, g, m, img, K: np_edge(p, g, m, img),
+    "norm": lambda p, g, m, img, K: np_normal(p, g, m, K),
+    "total": np_total,
+}
+
+
+# ------------------------------------------------------------------ properties
+
+
+@settings(max_examples=8, deadline=None, derandomize=True)
+@given(cases())
+def test_agrees_with_numpy_transcription(c):
+    args = _args(c)
+    for name in LOSSES:
+        ours = _both(name, *args)
+        ref = NP[name](*args)
+        np.testing.assert_allclose(ours, ref, rtol=2e-4, atol=1e-6, err_msg=name)
+
+
+@SETTINGS
+@given(cases(), st.floats(0.2, 5.0), st.floats(-2.0, 2.0))
+def test_ssi_invariant_to_positive_affine_maps(c, a, b):
+    base = _both("ssi", *_args(c))
+    mapped = _both("ssi", *_args(c, pred=(a * c["pred"] + b).astype(np.float32)))
+    np.testing.assert_allclose(mapped, base, rtol=2e-4, atol=1e-6)
+    assert base > 0.0  # noisy prediction: not trivially zero
+
+
+@SETTINGS
+@given(cases())
+def test_every_loss_is_zero_and_minimal_at_identity(c):
+    exact = _args(c, pred=c["gt"])
+    noisy = _args(c)
+    for name in LOSSES:
+        z = _both(name, *exact)
+        n = _both(name, *noisy)
+        assert abs(z) <= 1e-6, (name, z)
+        assert n > z, (name, n, z)
+
+
+@SETTINGS
+@given(cases(), st.floats(0.3, 4.0))
+def test_normal_loss_invariant_to_positive_rescaling(c, k):
+    base = _both("norm", *_args(c))
+    scaled = _both("norm", *_args(c, pred=(k * c["pred"]).astype(np.float32)))
+    np.testing.assert_allclose(scaled, base, rtol=2e-4, atol=1e-6)
+    of_gt = _both("norm", *_args(c, pred=(k * c["gt"]).astype(np.float32)))
+    assert abs(of_gt) <= 1e-5
+    assert base > 1e-4
+
+
+@SETTINGS
+@given(cases(), st.floats(-3.0, 3.0))
+def test_edge_and_gradient_terms_invariant_to_shift(c, shift):
+    shifted = (c["pred"] + np.float32(shift)).astype(np.float32)
+    for name in ("edge", "reg"):
+        base = _both(name, *_args(c))
+        moved = _both(name, *_args(c, pred=shifted))
+        np.testing.assert_allclose(moved, base, rtol=1e-4, atol=1e-5, err_msg=name)
+        assert base > 0
+
+
+@SETTINGS
+@given(cases(), st.floats(1e-4, 1e-2), st.floats(1e3, 1e4))
+def test_scale_loss_is_mse_for_small_and_linear_for_large_errors(c, small, large):
+    eta = 0.2
+    g, v = c["gt"], c["valid"]
+    sign = np.where(c["rng"].uniform(size=g.shape) > 0.5, 1.0, -1.0).astype(np.float32)
+    e_small = (sign * small).astype(np.float32)
+    got = _both("scale", *_args(c, pred=g + e_small))
+    mse = float(np.mean((g + e_small - g)[v].astype(np.float64) ** 2))
+    # 1/(1 + eta |e|) >= 1 - eta |e|: relative deviation from MSE below eta * |e|
+    assert abs(got - mse) <= 1.5 * eta * small * mse + 1e-12
+    # large errors: L ~ |e| / eta, i.e. growth is linear (doubling e doubles L)
+    l1 = _both("scale", *_args(c, pred=(g + sign * large).astype(np.float32)))
+    l2 = _both("scale", *_args(c, pred=(g + sign * 2 * large).astype(np.float32)))
+    np.testing.assert_allclose(l1, large / eta, rtol=5e-3)
+    np.testing.assert_allclose(l2 / l1, 2.0, rtol=5e-3)
+
+
+BERHU_JIT = _counted_jit("berhu_pointwise", L.berhu_pointwise)
+
+
+@SETTINGS
+@given(st.floats(1e-3, 10.0), st.floats(1e-6, 1e-3))
+def test_berhu_continuous_at_c(c, rel):
+    delta = c * rel
+    f = BERHU_JIT
+    for fn in (L.berhu_pointwise, f):
+        at = float(fn(jnp.float32(c), jnp.float32(c)))
+        below = float(fn(jnp.float32(c - delta), jnp.float32(c)))
+        above = float(fn(jnp.float32(c + delta), jnp.float32(c)))
+        np.testing.assert_allclose(at, c, rtol=1e-6)
+        # value and slope (1 on both sides) continuous: jumps bounded by ~ delta
+        assert abs(above - at) <= 1.01 * delta + 1e-6 * c
+        assert abs(at - below) <= 1.01 * delta + 1e-6 * c
+        ga = float(jax.grad(fn)(jnp.float32(c + delta), jnp.float32(c)))
+        gb = float(jax.grad(fn)(jnp.float32(c - delta), jnp.float32(c)))
+        assert abs(ga - gb) <= 2 * rel + 1e-5
+    assert TRACES[("berhu_pointwise", ((), ()))] == 1
+    # the quadratic branch really is quadratic above c (not the L1 branch)
+    np.testing.assert_allclose(float(L.berhu_pointwise(jnp.float32(3 * c), jnp.float32(c))),
+                               5 * c, rtol=1e-5)
+
+
+def _grad_all(name, args):
+    eager, _ = FNS[name]
+    return np.asarray(jax.grad(lambda p: eager(p, *args[1:]))(jnp.asarray(args[0])))
+
+
+GRAD_JIT = {name: _counted_jit("grad_" + name, jax.grad(f)) for name, f in LOSSES.items()}
+
+
+@settings(max_examples=3, deadline=None, derandomize=True)
+@given(cases(shapes=SHAPES[:1]))
+def test_gradients_finite_at_zero_error_masked_pixels_and_empty_masks(c):
+    g, v = c["gt"], c["valid"]
+    # garbage in masked pixels must not leak into values or gradients
+    pred_bad = np.where(v, c["pred"], np.float32(np.nan)).astype(np.float32)
+    pred_bad[~v & (c["rng"].uniform(size=v.shape) > 0.5)] = np.inf
+    empty = np.zeros_like(v)
+    for name in LOSSES:
+        for pred, valid in ((g, v), (pred_bad, v), (c["pred"], empty), (pred_bad, empty)):
+            args = (pred, g, valid, c["image"], c["K"])
+            val = _both(name, *args)
+            assert np.isfinite(val), name
+            grads = [_grad_all(name, args), np.asarray(GRAD_JIT[name](*args))]
+            key = ("grad_" + name, tuple(np.shape(a) for a in args))
+            assert TRACES[key] == 1
+            for gr in grads:
+                assert np.all(np.isfinite(gr)), name
+                assert np.all(gr[~valid] == 0), name  # masked pixels get no gradient
+            if not valid.any():
+                assert val == 0.0, name
+        # non-degenerate: a noisy prediction does produce a gradient on valid pixels
+        assert np.abs(_grad_all(name, _args(c))).max() > 0, name
+
+
+X64_FNS = {
+    "ssi": lambda x, g, v, img, K: L.ssi_loss(x, g, v),
+    "reg": lambda x, g, v, img, K: L.gradient_reg_loss(x, g, v),
+    "scale": lambda x, g, v, img, K: L.scale_loss(x, g, v),
+    "edge": lambda x, g, v, img, K: L.edge_loss(x, g, v, img),
+    "norm": lambda x, g, v, img, K: L.normal_loss(x, g, v, K),
+}
+X64_JIT = {name: jax.jit(f) for name, f in X64_FNS.items()}
+
+
+@settings(max_examples=2, deadline=None, derandomize=True)
+@given(cases(min_valid=0.1, shapes=SHAPES[:1]))
+def test_x64_gradient_checks(c):
+    with jax.enable_x64(True):
+        p = jnp.asarray(c["pred"], jnp.float64)
+        g = jnp.asarray(c["gt"], jnp.float64)
+        v, img = c["valid"], jnp.asarray(c["image"], jnp.float64)
+        K = jnp.asarray(c["K"], jnp.float64)
+        for name, jf in X64_JIT.items():
+            f = functools.partial(jf, g=g, v=v, img=img, K=K)
+            assert f(p).dtype == jnp.float64, name
+            check_grads(f, (p,), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5,
+                        rtol=1e-5)
+        # BerHu pointwise with a fixed threshold (away from the kink at |e| = c)
+        e = jnp.asarray(c["rng"].uniform(-2, 2, (20,)), jnp.float64)
+        check_grads(lambda x: L.berhu_pointwise(x, 0.5), (e,), order=2, eps=1e-6)
+        # BerHu loss: c is a stop-gradient statistic, so its gradient is the pointwise
+        # derivative at fixed c, averaged over the valid pixels
+        gr = np.asarray(jax.grad(lambda x: L.berhu_loss(x, g, v))(p))
+        e_np = np.asarray(g) - np.asarray(p)
+        ref = np.zeros_like(e_np)
+        n = v.sum()
+        for b in range(e_np.shape[0]):
+            cb = 0.1 * np.abs(e_np[b][v[b]]).max()
+            d = np.where(np.abs(e_np[b]) <= cb, -np.sign(e_np[b]), -e_np[b] / cb)
+            ref[b] = np.where(v[b], d / n, 0.0)
+        np.testing.assert_allclose(gr, ref, rtol=1e-9, atol=1e-12)
+
+
+# ------------------------------------------------------------------ fixed cases
+
+
+def test_ssi_scale_shift_recovered():
+    rng = np.random.default_rng(0)
+    g = rng.uniform(1, 3, (2, 5, 6)).astype(np.float32)
+    v = np.ones(g.shape, bool)
+    p = (g - 0.7) / 2.5  # gt = 2.5 * p + 0.7
+    s, t = L.ssi_align(p, g, v)
+    np.testing.assert_allclose(np.asarray(s), [2.5, 2.5], rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(t), [0.7, 0.7], rtol=1e-5, atol=1e-5)
+
+
+def test_constant_prediction_is_finite():
+    g = np.linspace(1, 2, 2 * 6 * 7, dtype=np.float32).reshape(2, 6, 7)
+    p = np.full_like(g, 1.3)
+    v = np.ones(g.shape, bool)
+    s, t = L.ssi_align(p, g, v)
+    np.testing.assert_array_equal(np.asarray(s), [0.0, 0.0])
+    np.testing.assert_allclose(np.asarray(t), g.mean((1, 2)), rtol=1e-6)
+    val = L.ssi_loss(p, g, v)
+    np.testing.assert_allclose(float(val), 0.5 * np.mean((g - g.mean((1, 2), keepdims=True)) ** 2),
+                               rtol=1e-5)
+    gr = jax.grad(L.ssi_loss)(jnp.asarray(p), g, v)
+    assert np.all(np.isfinite(np.asarray(gr)))
+
+
+def test_total_uses_object_mask_for_local_terms():
+    rng = np.random.default_rng(1)
+    shape = (1, 6, 7)
+    g = rng.uniform(1, 2, shape).astype(np.float32)
+    v = np.ones(shape, bool)
+    obj = np.zeros(shape, bool)
+    obj[:, 1:4, 1:5] = True
+    p = g.copy()
+    p[~obj] += 0.5  # errors only outside the object
+    img = rng.uniform(size=shape + (3,)).astype(np.float32)
+    K = np.array([[10, 0, 3], [0, 10, 3], [0, 0, 1]], np.float32)
+    _, parts = L.total_depth_loss(p, g, v, obj, img, K)
+    for k in ("scale", "edge", "norm"):
+        assert float(parts[k]) == pytest.approx(0.0, abs=1e-6), k
+    assert float(parts["berhu"]) > 0.0
+    _, parts_all = L.total_depth_loss(p, g, v, None, img, K)
+    assert float(parts_all["scale"]) > 0.0
+    tot, parts = L.total_depth_loss(p, g, v, obj, img, K)
+    np.testing.assert_allclose(
+        float(tot), float(parts["ssi"] + 0.5 * parts["reg"] + 0.9 * parts["berhu"]
+                          + parts["scale"] + 0.7 * parts["edge"] + 0.6 * parts["norm"]),
+        rtol=1e-6)
+
+
+def test_uint8_image_matches_float_image():
+    rng = np.random.default_rng(2)
+    shape = (2, 5, 6)
+    g = rng.uniform(1, 2, shape).astype(np.float32)
+    p = g + rng.normal(0, 0.1, shape).astype(np.float32)
+    v = np.ones(shape, bool)
+    img8 = rng.integers(0, 256, shape + (3,), dtype=np.uint8)
+    a = L.edge_loss(p, g, v, img8)
+    b = L.edge_loss(p, g, v, img8.astype(np.float32) / 255.0)
+    np.testing.assert_allclose(float(a), float(b), rtol=1e-6)
+
+
+@pytest.mark.parametrize("bad, arg", [
+    (dict(gt=np.ones((2, 5, 5), np.float32)), "gt"),
+    (dict(valid=np.ones((2, 5, 6), bool)), "valid"),
+    (dict(pred=np.ones((6, 5), np.float32)), "pred"),
+    (dict(K=np.eye(4, dtype=np.float32)), "K"),
+    (dict(K=np.ones((3, 3, 3), np.float32)), "K"),
+    (dict(image=np.ones((2, 6, 4, 3), np.float32)), "image"),
+    (dict(obj_mask=np.ones((2, 6), bool)), "obj_mask"),
+])
+def test_bad_input_names_the_argument(bad, arg):
+    kw = dict(pred=np.ones((2, 6, 5), np.float32), gt=np.ones((2, 6, 5), np.float32),
+              valid=np.ones((2, 6, 5), bool), obj_mask=None,
+              image=np.ones((2, 6, 5, 3), np.float32),
+              K=np.eye(3, dtype=np.float32))
+    kw.update(bad)
+    with pytest.raises(ValueError, match=arg):
+        L.total_depth_loss(kw["pred"], kw["gt"], kw["valid"], kw["obj_mask"], kw["image"],
+                           kw["K"])
+    if arg in ("gt", "valid", "pred"):
+        for f in (L.ssi_loss, L.gradient_reg_loss, L.berhu_loss, L.scale_loss):
+            with pytest.raises(ValueError, match=arg):
+                f(kw["pred"], kw["gt"], kw["valid"])
+    if arg == "K":
+        with pytest.raises(ValueError, match="K"):
+            L.normal_loss(kw["pred"], kw["gt"], kw["valid"], kw["K"])
+
+
+@pytest.mark.parametrize("field, value", [("w_edge", -1.0), ("eta", float("nan")),
+                                          ("reg_scales", 0), ("berhu_c_frac", 0.0)])
+def test_bad_config(field, value):
+    with pytest.raises(ValueError, match=field):
+        L.DepthLossConfig(**{field: value})

@@ -1,13 +1,12 @@
 """SingRef6D-JAX demo: estimate a 6D pose on a synthetic pair (see singref6d_jax.demo)."""
 import argparse
 
-from singref6d_jax.demo import add_demo_args, run_demo
+from singref6d_jax.demo import add_demo_args, run_demo_args
 
 
 def main(argv=None):
     args = add_demo_args(argparse.ArgumentParser(description=__doc__)).parse_args(argv)
-    run_demo(args.out, args.object, args.axis, args.angle, args.seed, tuple(args.size),
-             args.hypotheses, args.threshold)
+    run_demo_args(args)
 
 
 if __name__ == "__main__":

@@ -6,3 +6,16 @@ Public face (see README): geometry and pose solving (:mod:`singref6d_jax.geometr
 """
 
 __version__ = "0.1.0"
+
+__all__ = ["infer", "encode_reference", "load_params", "PipelineConfig"]
+
+
+def __getattr__(name):
+    # lazy: importing the package does not pull in the models
+    if name in ("infer", "encode_reference", "PipelineConfig"):
+        from singref6d_jax import pipeline
+        return getattr(pipeline, name)
+    if name == "load_params":
+        from singref6d_jax.params import load_params
+        return load_params
+    raise AttributeError(f"module 'singref6d_jax' has no attribute {name!r}")

@@ -23,7 +23,7 @@ def _enable_compilation_cache():
 
 
 def main(argv=None) -> int:
-    from singref6d_jax.demo import add_demo_args, run_demo
+    from singref6d_jax.demo import add_demo_args, run_demo_args
 
     ap = argparse.ArgumentParser(prog="singref6d", description="SingRef6D-JAX command line")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -31,6 +31,5 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     _enable_compilation_cache()
     if args.cmd == "demo":
-        run_demo(args.out, args.object, args.axis, args.angle, args.seed, tuple(args.size),
-                 args.hypotheses, args.threshold)
+        run_demo_args(args)
     return 0

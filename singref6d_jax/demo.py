@@ -12,10 +12,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from singref6d_jax.correspondence import pose_from_matches
 from singref6d_jax.data.synthetic import OBJECT_KINDS, make_pair
 from singref6d_jax.geometry import rotation_error, translation_error
-from singref6d_jax.matching.sift import SiftConfig, sift_match
+from singref6d_jax.pipeline import PipelineConfig, infer
 from singref6d_jax.pose import RansacConfig
 
 __all__ = ["run_demo", "add_demo_args"]
@@ -32,17 +31,33 @@ def add_demo_args(p):
     p.add_argument("--size", type=int, nargs=2, default=(480, 640), metavar=("H", "W"))
     p.add_argument("--hypotheses", type=int, default=1024, help="RANSAC hypotheses")
     p.add_argument("--threshold", type=float, default=0.01, help="RANSAC inlier threshold, m")
+    p.add_argument("--depth-weights", default=None,
+                   help="converted DAv2 .npz: use the learned depth instead of the oracle")
+    p.add_argument("--scaler-ckpt", default=None, help="trained token scalers (scaler.npz)")
+    p.add_argument("--loftr-weights", default=None,
+                   help="converted LoFTR .npz: use depth-aware LoFTR instead of SIFT")
     return p
+
+
+def run_demo_args(args) -> dict:
+    """:func:`run_demo` from parsed :func:`add_demo_args` options."""
+    return run_demo(args.out, args.object, args.axis, args.angle, args.seed, tuple(args.size),
+                    args.hypotheses, args.threshold, depth_weights=args.depth_weights,
+                    scaler_ckpt=args.scaler_ckpt, loftr_weights=args.loftr_weights)
 
 
 def run_demo(out: str | Path = "outputs/demo", object: str = "box", axis: str = "z",
              angle: float = 30.0, seed: int = 0, size=(480, 640), hypotheses: int = 1024,
-             threshold: float = 0.01, verbose: bool = True) -> dict:
-    """Run the demo and write ``result.json`` and ``demo.png`` under ``out``.
+             threshold: float = 0.01, verbose: bool = True, *, depth_weights=None,
+             scaler_ckpt=None, loftr_weights=None) -> dict:
+    """Run the demo through :func:`singref6d_jax.infer`; write ``result.json`` and
+    ``demo.png`` under ``out``.
 
-    Depth: the renderer's exact depth (oracle; the paper's "GT depth" rows). Matching:
-    OpenCV SIFT inside the object masks (the paper's SIFT baseline). Returns the result
-    dict that is written to ``result.json``.
+    Without weight files: the renderer's exact depth (oracle; the paper's "GT depth" rows)
+    and OpenCV SIFT inside the object masks (the paper's SIFT baseline). With converted
+    weights (``depth_weights``, optionally ``scaler_ckpt``; ``loftr_weights``) the learned
+    depth and/or depth-aware LoFTR replace them. The report says which was used. Returns
+    the dict written to ``result.json``.
     """
     from singref6d_jax.viz import pose_figure
 
@@ -53,51 +68,70 @@ def run_demo(out: str | Path = "outputs/demo", object: str = "box", axis: str = 
     pair = make_pair(object, axis=axis, angle_deg=angle, hw=tuple(size), seed=seed)
     t["render_s"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
-    depth_q, depth_r = pair.query.depth, pair.ref.depth      # oracle depth
-    t["depth_s"] = time.perf_counter() - t0
+    ransac = RansacConfig(num_hypotheses=hypotheses, inlier_threshold=threshold)
+    if depth_weights or loftr_weights:
+        from singref6d_jax.params import load_params
 
+        params, config = load_params(depth_weights, scaler_ckpt, loftr_weights, ransac=ransac)
+    else:
+        params, config = None, PipelineConfig(depth="oracle", matcher="sift", ransac=ransac)
+    t["load_s"] = time.perf_counter() - t0 - t["render_s"]
+    depth_used = "learned (DAv2 + token scalers)" if config.depth == "learned" else "oracle (renderer)"
+    matcher_used = "depth-aware LoFTR" if config.matcher == "loftr" else "SIFT"
+    batch = {"query_rgb": pair.query.rgb[None], "ref_rgb": pair.ref.rgb[None],
+             "query_mask": pair.query.mask[None], "ref_mask": pair.ref.mask[None],
+             "K_query": pair.query.K[None], "K_ref": pair.ref.K[None],
+             "T_ref": pair.ref.T_m2c[None], "key": jax.random.PRNGKey(seed)}
+    if config.depth == "oracle":
+        batch["query_depth"], batch["ref_depth"] = pair.query.depth[None], pair.ref.depth[None]
     t0 = time.perf_counter()
-    m = sift_match(pair.query.rgb, pair.ref.rgb, pair.query.mask, pair.ref.mask, SiftConfig())
-    t["match_s"] = time.perf_counter() - t0
+    res = jax.block_until_ready(infer(params, batch, config))
+    t["infer_first_call_s"] = time.perf_counter() - t0        # includes XLA compilation
+    t0 = time.perf_counter()
+    res = jax.block_until_ready(infer(params, batch, config))
+    t["infer_s"] = time.perf_counter() - t0
+    m = jax.tree_util.tree_map(lambda a: np.asarray(a[0]), res["matches"])
 
-    cfg = RansacConfig(num_hypotheses=hypotheses, inlier_threshold=threshold)
-    solve = jax.jit(pose_from_matches, static_argnames=("cfg",))
-    args = (jax.random.PRNGKey(seed), m, depth_q, depth_r, pair.query.K, pair.ref.K,
-            pair.ref.T_m2c)
-    t0 = time.perf_counter()
-    q = jax.block_until_ready(solve(*args, cfg=cfg))
-    t["solve_first_call_s"] = time.perf_counter() - t0       # includes XLA compilation
-    t0 = time.perf_counter()
-    q = jax.block_until_ready(solve(*args, cfg=cfg))
-    t["solve_s"] = time.perf_counter() - t0
-
-    T_est = np.asarray(q.T_query)
+    T_est = np.asarray(res["T_query"][0])
     T_gt = pair.query.T_m2c
     rot_err = float(np.rad2deg(rotation_error(T_est, T_gt)))
     tra_err = float(translation_error(T_est, T_gt))
     result = {
         "object": object, "axis": axis, "angle_deg": angle, "seed": seed,
-        "depth": "oracle (renderer)", "matcher": "sift",
-        "valid": bool(q.solve.valid),
+        "depth": depth_used, "matcher": matcher_used,
+        "valid": bool(res["valid"][0]),
         "rotation_error_deg": rot_err, "translation_error_m": tra_err,
-        "num_matches": int(np.sum(m.valid)), "num_inliers": int(q.solve.num_inliers),
+        "num_matches": int(np.sum(m.valid)), "num_inliers": int(res["num_inliers"][0]),
         "T_query_est": T_est.tolist(), "T_query_gt": np.asarray(T_gt).tolist(),
         "seconds": {k: round(v, 4) for k, v in t.items()},
         "device": jax.devices()[0].platform,
     }
     (out / "result.json").write_text(json.dumps(result, indent=2))
-    pose_figure(out / "demo.png", pair.query.rgb, pair.ref.rgb, np.asarray(m.kpts0),
-                np.asarray(m.kpts1), np.asarray(m.valid), np.asarray(q.solve.inliers),
-                pair.mesh.bounds, pair.query.K, T_gt, T_est, depth_query=depth_q,
+    depth_q = np.zeros(pair.query.depth.shape, np.float32)      # the crop's depth, pasted back
+    _paste_crop_depth(depth_q, np.asarray(res["depth_query"][0]), np.asarray(res["box_query"][0]))
+    pose_figure(out / "demo.png", pair.query.rgb, pair.ref.rgb, m.kpts0, m.kpts1, m.valid,
+                np.asarray(res["inliers"][0]), pair.mesh.bounds, pair.query.K, T_gt, T_est,
+                depth_query=depth_q,
                 title=f"{object}, {angle:g} deg about {axis}: rot err {rot_err:.2f} deg, "
                       f"trans err {tra_err * 1000:.1f} mm")
     if verbose:
         print(f"SingRef6D-JAX demo ({object}, query rotated {angle:g} deg about {axis}; "
-              f"depth: oracle, matcher: SIFT, device: {result['device']})")
+              f"depth: {depth_used}, matcher: {matcher_used}, device: {result['device']})")
         print(f"  matches {result['num_matches']}, inliers {result['num_inliers']}, "
               f"valid {result['valid']}")
         print(f"  rotation error {rot_err:.3f} deg, translation error {tra_err * 1000:.2f} mm")
         print("  seconds: " + ", ".join(f"{k} {v:.3f}" for k, v in t.items()))
         print(f"  wrote {out / 'result.json'} and {out / 'demo.png'}")
     return result
+
+
+def _paste_crop_depth(full: np.ndarray, crop: np.ndarray, box: np.ndarray) -> None:
+    """Nearest-neighbour paste of a crop depth map back into the full image (for display)."""
+    H, W = full.shape
+    h, w = crop.shape
+    x0, y0, x1, y1 = box
+    v, u = np.mgrid[0:H, 0:W]
+    cu = np.floor((u - x0) / (x1 - x0) * w).astype(int)
+    cv = np.floor((v - y0) / (y1 - y0) * h).astype(int)
+    ok = (cu >= 0) & (cu < w) & (cv >= 0) & (cv < h)
+    full[ok] = crop[cv[ok], cu[ok]]

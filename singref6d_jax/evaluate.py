@@ -689,7 +689,8 @@ def pipeline_from_args(depth: str = "oracle", matcher: str = "sift", *,
     """``(PipelineConfig, params)`` for a depth/matcher setting.
 
     Oracle depth + SIFT needs no weights (``params=None``). Otherwise the weight files the
-    setting needs must be given (``depth="learned"``: ``depth_weights`` and ``scaler_ckpt``;
+    setting needs must be given (``depth="learned"``: ``depth_weights``, optionally
+    ``scaler_ckpt`` (without it the scalers are untrained, i.e. vanilla DAv2);
     ``matcher="loftr"``: ``loftr_weights``) and are read by
     ``singref6d_jax.load_params(depth_weights=..., scaler_ckpt=..., loftr_weights=...)``
     (imported only then). ``load_params`` may return the param tree, or
@@ -704,7 +705,9 @@ def pipeline_from_args(depth: str = "oracle", matcher: str = "sift", *,
         raise ValueError(f"matcher: got {matcher!r}, expected one of {MATCHERS}")
     need = []
     if depth == "learned":
-        need += [("depth_weights", depth_weights), ("scaler_ckpt", scaler_ckpt)]
+        need += [("depth_weights", depth_weights)]
+        if scaler_ckpt is not None:
+            need += [("scaler_ckpt", scaler_ckpt)]
     if matcher == "loftr":
         need += [("loftr_weights", loftr_weights)]
     for name, v in need:
@@ -727,6 +730,8 @@ def pipeline_from_args(depth: str = "oracle", matcher: str = "sift", *,
                       loftr_weights=loftr_weights if matcher == "loftr" else None)
     extra: dict = {}
     params = got
+    if isinstance(got, tuple) and len(got) == 2 and isinstance(got[1], PipelineConfig):
+        return got[1].replace(depth=depth, matcher=matcher, depth_prior=depth_prior), got[0]
     if isinstance(got, tuple) and len(got) == 2 and isinstance(got[1], Mapping):
         params, extra = got[0], dict(got[1])
     cfg = PipelineConfig(depth=depth, matcher=matcher, depth_prior=depth_prior,

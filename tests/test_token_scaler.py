@@ -43,7 +43,10 @@ def _random_tree(shapes, seed):
 
 @pytest.fixture(scope="module")
 def model():
-    shapes = jax.eval_shape(lambda k: dav2.init(k, TINY_DAV2), jax.random.PRNGKey(0))
+    from singref6d_jax.convert.common import unflatten_tree
+
+    shapes = unflatten_tree({k: jax.ShapeDtypeStruct(s, jnp.float32)
+                             for k, s in dav2.param_shapes(TINY_DAV2).items()})
     depth_params = _random_tree(shapes, 0)
     params = sr.init(jax.random.PRNGKey(1), CFG, depth_params=depth_params)
     x = jnp.asarray(np.random.default_rng(2).normal(size=X_SHAPE).astype(np.float32))
@@ -377,11 +380,11 @@ def test_param_accounting(encoder, width):
 
 def test_ablation_configs_param_trees():
     no_ts = CFG.replace(use_token_scaler=False)
-    tree = jax.eval_shape(lambda k: sr._init_all(k, no_ts), jax.random.PRNGKey(0))
-    assert sorted(tree["scaler"]) == ["scale_layer"]
+    tree = jax.eval_shape(lambda k: sr._init_scaler(k, no_ts), jax.random.PRNGKey(0))
+    assert sorted(tree) == ["scale_layer"]
     no_sa = CFG.replace(use_dynamic_scale=False)
-    tree = jax.eval_shape(lambda k: sr._init_all(k, no_sa), jax.random.PRNGKey(0))
-    assert sorted(tree["scaler"]) == ["level_1", "level_2", "level_3", "level_4"]
+    tree = jax.eval_shape(lambda k: sr._init_scaler(k, no_sa), jax.random.PRNGKey(0))
+    assert sorted(tree) == ["level_1", "level_2", "level_3", "level_4"]
 
 
 # ------------------------------------------------------------------ bad input

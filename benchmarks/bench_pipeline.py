@@ -1,0 +1,212 @@
+"""Whole-pipeline throughput: ``singref6d_jax.infer`` vs the composed PyTorch reference.
+
+Same random weights for both (the official Depth-Anything-V2 ViT-S and kornia's LoFTR,
+seeded, converted through our converters), the same synthetic pairs and 256x256 crops:
+
+* ours: ``infer`` (crop -> learned depth -> depth-aware LoFTR -> RANSAC), one jit, warm,
+  for B = 1 and B = 8, with a per-stage breakdown (each stage jitted on its own);
+* reference: official DAv2 (PyTorch eager) on both crops + kornia LoFTR (RGB: kornia has no
+  depth-aware mode) + Open3D correspondence RANSAC, run on the crops ours produced;
+* reference cache: 8 queries against ONE reference, with and without
+  ``encode_reference`` (the PyTorch reference recomputes the reference for each query).
+
+    .venv/bin/python benchmarks/bench_pipeline.py [--repeats 2] [--batch 1 8]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+def _pairs(n, hw=(480, 640)):
+    from singref6d_jax.data.synthetic import make_pair
+
+    kinds = ("box", "cylinder", "mug")
+    return [make_pair(kinds[i % 3], angle_deg=20 + 5 * i, hw=hw, seed=i) for i in range(n)]
+
+
+def _batch(pairs, same_ref=False):
+    import jax
+
+    ref = (lambda p: pairs[0]) if same_ref else (lambda p: p)
+    return {"query_rgb": np.stack([p.query.rgb for p in pairs]),
+            "ref_rgb": np.stack([ref(p).ref.rgb for p in pairs]),
+            "query_mask": np.stack([p.query.mask for p in pairs]),
+            "ref_mask": np.stack([ref(p).ref.mask for p in pairs]),
+            "K_query": np.stack([p.query.K for p in pairs]),
+            "K_ref": np.stack([ref(p).ref.K for p in pairs]),
+            "T_ref": np.stack([ref(p).ref.T_m2c for p in pairs]),
+            "key": jax.random.PRNGKey(0)}
+
+
+def _time(fn, repeats):
+    import jax
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts), first
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--batch", type=int, nargs="+", default=[1, 8])
+    ap.add_argument("--skip-reference", action="store_true")
+    a = ap.parse_args(argv)
+
+    import jax
+    import torch
+
+    from bench_depth import build_reference
+    from bench_matching import _kornia_model
+    from singref6d_jax.convert.depth import convert_state_dict as convert_dav2
+    from singref6d_jax.convert.loftr import convert_state_dict as convert_loftr
+    from singref6d_jax.models import depth_anything as dav2
+    from singref6d_jax.models import singref_depth as sd
+    from singref6d_jax.models.loftr import loftr
+    from singref6d_jax import pipeline as pl
+    from singref6d_jax.pipeline import PipelineConfig, encode_reference, infer
+    from singref6d_jax.pose import RansacConfig
+
+    jax.config.update("jax_default_matmul_precision", "highest")
+    torch.set_grad_enabled(False)
+    ref_dav2 = build_reference(0)
+    dparams, dcfg = convert_dav2(ref_dav2.state_dict(), encoder="vits")
+    dcfg = dcfg.replace(metric=True, max_depth=19.0)
+    mcfg = sd.SingRefDepthConfig(depth=dcfg)
+    scaler = sd.init(jax.random.PRNGKey(0), mcfg, depth_params=dparams)["scaler"]
+    kor = _kornia_model(0)
+    lcfg = loftr.LoFTRConfig(num_slots=1024)
+    lparams = convert_loftr({k: v.numpy() for k, v in kor.state_dict().items()}, lcfg)
+    params = {"depth": jax.tree_util.tree_map(jax.numpy.asarray, dparams), "scaler": scaler,
+              "matcher": jax.tree_util.tree_map(jax.numpy.asarray, lparams)}
+    cfg = PipelineConfig(depth="learned", matcher="loftr", depth_model=mcfg, loftr=lcfg,
+                         ransac=RansacConfig(num_hypotheses=1024, inlier_threshold=0.01))
+    print(f"jax {jax.__version__} ({jax.devices()[0].platform}), torch {torch.__version__}, "
+          f"threads {torch.get_num_threads()}; ViT-S DAv2 + LoFTR (random weights), crops 256")
+
+    rows = []
+    for B in a.batch:
+        pairs = _pairs(B)
+        batch = _batch(pairs)
+        med, first = _time(lambda: infer(params, batch, cfg)["T_query"], a.repeats)
+        # per-stage: encode (crop + depth + LoFTR features) for one side, matching, pose
+        q_in = (batch["query_rgb"], batch["query_mask"], batch["K_query"], None)
+        enc_d = jax.jit(lambda p, *x: pl._encode_side(p, *x, cfg.replace(matcher="sift")))
+        t_depth, _ = _time(lambda: enc_d(params, *q_in[:3], None)["depth"], a.repeats)
+        enc = pl._encode_jit(params, *q_in, cfg)
+        t_feat, _ = _time(lambda: pl._encode_jit(params, *q_in, cfg)["features"], a.repeats)
+        mfn = jax.jit(lambda p, e0, e1, m0, m1: loftr.match_encoded(p, lcfg, e0, e1, m0, m1))
+        t_match, _ = _time(lambda: mfn(params["matcher"], enc["features"], enc["features"],
+                                       enc["mask"], enc["mask"]), a.repeats)
+        ours = {"B": B, "ours_s": med, "ours_pairs_per_s": B / med, "compile_s": first - med,
+                "depth_one_side_s": t_depth, "encode_one_side_s": t_feat,
+                "match_s": t_match}
+        if not a.skip_reference:
+            ours.update(_reference(ref_dav2, kor, params, batch, cfg, a.repeats))
+        rows.append(ours)
+        print(ours, flush=True)
+
+    # reference cache: 8 queries against one reference
+    pairs = _pairs(8)
+    batch = _batch(pairs, same_ref=True)
+    no_cache, _ = _time(lambda: infer(params, batch, cfg)["T_query"], a.repeats)
+    cache = encode_reference(params, {k: batch[k][:1] for k in ("ref_rgb", "ref_mask", "K_ref")}, cfg)
+    qb = {k: v for k, v in batch.items() if not k.startswith("ref_") and k != "K_ref"}
+    with_cache, _ = _time(lambda: infer(params, qb, cfg, ref_cache=cache)["T_query"], a.repeats)
+    print(f"8 queries vs 1 reference: no cache {no_cache:.2f} s ({8 / no_cache:.3f} q/s), "
+          f"cache {with_cache:.2f} s ({8 / with_cache:.3f} q/s), speed-up "
+          f"{no_cache / with_cache:.2f}x")
+    for r in rows:
+        line = (f"B={r['B']}: ours {r['ours_s']:.2f} s ({r['ours_pairs_per_s']:.3f} pairs/s, "
+                f"compile {r['compile_s']:.1f} s; depth/side {r['depth_one_side_s']:.2f} s, "
+                f"crop+depth+features/side {r['encode_one_side_s']:.2f} s, "
+                f"match {r['match_s']:.2f} s)")
+        if "ref_s" in r:
+            line += (f"; reference {r['ref_s']:.2f} s ({r['B'] / r['ref_s']:.3f} pairs/s; "
+                     f"depth {r['ref_depth_s']:.2f}, loftr {r['ref_loftr_s']:.2f}, "
+                     f"ransac {r['ref_ransac_s']:.3f}); ratio ref/ours "
+                     f"{r['ref_s'] / r['ours_s']:.2f}x, ref/ours-with-cache "
+                     f"{r['ref_s'] / (with_cache * r['B'] / 8):.2f}x")
+        print(line)
+    return 0
+
+
+def _reference(ref_dav2, kor, params, batch, cfg, repeats):
+    """The composed PyTorch reference on the crops our pipeline produced."""
+    import cv2
+    import open3d as o3d
+    import torch
+
+    from singref6d_jax import pipeline as pl
+
+    crop = lambda s: pl._encode_jit(None, batch[f"{s}_rgb"], batch[f"{s}_mask"],
+                                    batch["K_query" if s == "query" else "K_ref"],
+                                    np.ones(batch[f"{s}_mask"].shape, np.float32),
+                                    cfg.replace(matcher="sift", depth="oracle"))
+    cq, cr = crop("query"), crop("ref")
+    rgb_q = np.asarray(cq["rgb"]).clip(0, 255).astype(np.uint8)
+    rgb_r = np.asarray(cr["rgb"]).clip(0, 255).astype(np.uint8)
+    B = rgb_q.shape[0]
+    mean, std = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
+
+    def depth(imgs):
+        x = np.stack([(cv2.resize(im, (518, 518), interpolation=cv2.INTER_CUBIC) / 255.0 - mean) / std
+                      for im in imgs]).astype(np.float32)
+        d = ref_dav2(torch.from_numpy(x).permute(0, 3, 1, 2))
+        return torch.nn.functional.interpolate(d[:, None], (256, 256), mode="bilinear",
+                                               align_corners=True)[:, 0].numpy()
+
+    def run():
+        t0 = time.perf_counter()
+        dq, dr = depth(rgb_q), depth(rgb_r)
+        t1 = time.perf_counter()
+        g = lambda im: torch.from_numpy(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)[None].astype(np.float32) / 255)
+        out = kor({"image0": torch.stack([g(i) for i in rgb_q]), "image1": torch.stack([g(i) for i in rgb_r])})
+        t2 = time.perf_counter()
+        k0, k1, bid = out["keypoints0"].numpy(), out["keypoints1"].numpy(), out["batch_indexes"].numpy()
+        Kq, Kr = np.asarray(cq["K"]), np.asarray(cr["K"])
+        for b in range(B):
+            sel = bid == b
+            if sel.sum() < 3:
+                continue
+            pts = []
+            for kp, d, K in ((k0[sel], dq[b], Kq[b]), (k1[sel], dr[b], Kr[b])):
+                u = np.clip(np.round(kp).astype(int), 0, 255)
+                z = d[u[:, 1], u[:, 0]]
+                pts.append(np.stack([(kp[:, 0] - K[0, 2]) / K[0, 0] * z,
+                                     (kp[:, 1] - K[1, 2]) / K[1, 1] * z, z], -1))
+            ps, pd = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
+            ps.points = o3d.utility.Vector3dVector(pts[0].astype(np.float64))
+            pd.points = o3d.utility.Vector3dVector(pts[1].astype(np.float64))
+            idx = np.arange(len(pts[0]), dtype=np.int32)
+            o3d.pipelines.registration.registration_ransac_based_on_correspondence(
+                ps, pd, o3d.utility.Vector2iVector(np.stack([idx, idx], 1)), 0.01,
+                o3d.pipelines.registration.TransformationEstimationPointToPoint(False), 3, [],
+                o3d.pipelines.registration.RANSACConvergenceCriteria(100000, 0.999))
+        t3 = time.perf_counter()
+        return t3 - t0, t1 - t0, t2 - t1, t3 - t2
+
+    run()
+    ts = [run() for _ in range(repeats)]
+    med = lambda i: statistics.median(t[i] for t in ts)
+    return {"ref_s": med(0), "ref_depth_s": med(1), "ref_loftr_s": med(2), "ref_ransac_s": med(3)}
+
+
+if __name__ == "__main__":
+    sys.exit(main())

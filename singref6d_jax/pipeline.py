@@ -11,9 +11,13 @@ Steps for each (query, reference) pair of a batch:
 4. back-projection of the matches with the crop depth and crop intrinsics;
 5. RANSAC (weighted Procrustes) -> ``T_q2r``; ``T_query = inv(T_q2r) @ T_ref``.
 
-With ``matcher="loftr"`` the whole path (crop -> depth -> match -> pose) is ONE ``jax.jit``
-over the batch, no host round-trips. SIFT runs on the host (OpenCV) between a jitted crop
-/ depth stage and a jitted pose stage.
+With ``matcher="loftr"`` the path runs as two compiled programs with no host round-trip
+between them (arrays stay on the device): the reference encoding (crop -> depth -> 3-D
+points -> LoFTR features; :func:`encode_reference`) and the query program (crop -> depth
+-> features -> matching -> RANSAC -> pose), batched over pairs. Keeping the reference
+encoding a program of its own is what makes a cached reference give bit-identical results.
+SIFT runs on the host (OpenCV) between the jitted crop / depth stages and a jitted pose
+stage.
 
 A reference can be encoded once (:func:`encode_reference`) and reused for many queries:
 its crop, depth, 3-D points and (for LoFTR) backbone features are cached.
@@ -246,13 +250,12 @@ def _encode_jit(params, rgb, mask, K, depth, cfg):
 
 @partial(jax.jit, static_argnames=("cfg",))
 def _core_loftr(params, q_in, ref, T_ref, key, cfg):
-    """One jit: query crop -> depth -> LoFTR against the (cached or fresh) reference -> pose."""
+    """One jit: query crop -> depth -> LoFTR features -> matching against the encoded
+    reference -> pose."""
     from singref6d_jax.models.loftr import loftr
 
     TRACE_COUNT["core"] += 1
     q = _encode_side(params, *q_in, cfg)
-    if not isinstance(ref, dict):
-        ref = _encode_side(params, *ref, cfg)
     B = T_ref.shape[0]
     ref = _broadcast_ref(ref, B)
     m = loftr.match_encoded(params["matcher"], cfg.loftr, q["features"], ref["features"],
@@ -329,8 +332,10 @@ def infer(params: Optional[Mapping], batch: Mapping, config: PipelineConfig = No
     key = _key(b["key"])
     q_in = (b["query_rgb"], b["query_mask"], b["K_query"], b.get("query_depth"))
     if config.matcher == "loftr":
-        ref = ref_cache if ref_cache is not None else (
-            b["ref_rgb"], b["ref_mask"], b["K_ref"], b.get("ref_depth"))
+        # the reference is always encoded by the same compiled program, so a cached
+        # reference gives bit-identical results to an uncached one of the same batch
+        ref = ref_cache if ref_cache is not None else _encode_jit(
+            params, b["ref_rgb"], b["ref_mask"], b["K_ref"], b.get("ref_depth"), config)
         return _core_loftr(params, q_in, ref, b["T_ref"], key, config)
     # SIFT: jitted encode -> host OpenCV matching on the crops -> jitted pose
     q = _encode_jit(params, *q_in, config)

@@ -1,0 +1,456 @@
+"""Depth-Anything-V2 parity with the official PyTorch code and with Hugging Face, through our
+converter; preprocessing + infer_image end to end; hooks; bad input; trace-once.
+
+Reference models are seeded random inits (real weights cannot be downloaded here). The
+official package imports torchvision only for ``Compose``: a tiny stand-in module is put in
+``sys.modules`` before importing it (torchvision is not installed).
+"""
+
+from __future__ import annotations
+
+import sys
+import types
+from functools import partial
+
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+
+def _import_official():
+    """Import the official package with a stand-in ``torchvision.transforms.Compose``; the
+    stand-in is removed from ``sys.modules`` afterwards (``dpt`` keeps its reference), so
+    that e.g. transformers never mistakes it for a real torchvision."""
+    saved = {k: sys.modules.get(k) for k in ("torchvision", "torchvision.transforms")}
+    tv = types.ModuleType("torchvision")
+    tr = types.ModuleType("torchvision.transforms")
+
+    class Compose:
+        def __init__(self, transforms):
+            self.transforms = list(transforms)
+
+        def __call__(self, x):
+            for t in self.transforms:
+                x = t(x)
+            return x
+
+    tr.Compose = Compose
+    tv.transforms = tr
+    if saved["torchvision.transforms"] is None:
+        sys.modules["torchvision"] = tv
+        sys.modules["torchvision.transforms"] = tr
+    try:
+        import depth_anything_v2.dpt as dpt
+        from depth_anything_v2.dinov2 import DinoVisionTransformer
+        from depth_anything_v2.dinov2_layers import MemEffAttention, NestedTensorBlock
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                sys.modules.pop(k, None)
+    return dpt.DepthAnythingV2, dpt.DPTHead, DinoVisionTransformer, MemEffAttention, NestedTensorBlock
+
+
+torch = pytest.importorskip("torch")
+RefDAv2, RefDPTHead, DinoVisionTransformer, MemEffAttention, NestedTensorBlock = _import_official()
+
+import flax.linen as nn  # noqa: E402
+
+from singref6d_jax.convert.common import CheckpointMismatchError  # noqa: E402
+from singref6d_jax.convert.depth import convert_file  # noqa: E402
+from singref6d_jax.models import depth_anything as da  # noqa: E402
+
+jax.config.update("jax_default_matmul_precision", "highest")
+TOL = 1e-5
+
+
+def rel_err(a, ref):
+    a, ref = np.asarray(a, np.float64), np.asarray(ref, np.float64)
+    assert a.shape == ref.shape, (a.shape, ref.shape)
+    return float(np.abs(a - ref).max() / np.abs(ref).max())
+
+
+# ------------------------------------------------------------------ reference builders
+
+def randomize_(model: "torch.nn.Module", seed: int) -> None:
+    """Seeded random weights with non-trivial biases, norms and layer scales."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for n, p in model.named_parameters():
+            r = torch.randn(p.shape, generator=g)
+            if n.endswith(("gamma", "lambda1")):
+                p.copy_(1.0 + 0.3 * r)
+            elif "norm" in n and n.endswith("weight"):
+                p.copy_(1.0 + 0.2 * r)
+            elif p.ndim >= 2 and "token" not in n and "pos" not in n:
+                convt = ("resize_layers.0" in n or "resize_layers.1" in n
+                         or "reassemble_stage.layers.0.resize" in n or "reassemble_stage.layers.1.resize" in n)
+                fan_in = p.shape[0] if convt else p[0].numel()
+                p.copy_(r / fan_in ** 0.5)
+            else:
+                p.copy_(0.5 * r)
+
+
+def calibrate_(model, final_conv, run_pre, metric: bool) -> None:
+    """Shift the last conv's bias so that the random model's output is not dead (ReLU) or
+    saturated (sigmoid): mean(pre) -> +1 std (relative) or 0 (metric)."""
+    x = torch.from_numpy(np.random.default_rng(123).standard_normal((1, 3, 98, 126)).astype(np.float32))
+    with torch.no_grad():
+        pre = run_pre(x)
+        shift = pre.mean() - (0.0 if metric else pre.std())
+        final_conv.bias -= shift
+
+
+def make_official_metric_(model, max_depth: float) -> None:
+    """The official ``metric_depth`` variant: Sigmoid as the last head layer, x max_depth."""
+    model.depth_head.scratch.output_conv2[3] = torch.nn.Sigmoid()
+    model.max_depth = max_depth
+
+    def forward(self, x):
+        ph, pw = x.shape[-2] // 14, x.shape[-1] // 14
+        f = self.pretrained.get_intermediate_layers(x, self.intermediate_layer_idx[self.encoder],
+                                                    return_class_token=True)
+        return (self.depth_head(f, ph, pw) * self.max_depth).squeeze(1)
+
+    model.forward = types.MethodType(forward, model)
+
+
+def _official_pre(model):
+    seq = model.depth_head.scratch.output_conv2
+    act = seq[3]
+
+    def run(x):
+        seq[3] = torch.nn.Identity()
+        try:
+            ph, pw = x.shape[-2] // 14, x.shape[-1] // 14
+            f = model.pretrained.get_intermediate_layers(x, model.intermediate_layer_idx[model.encoder],
+                                                         return_class_token=True)
+            return model.depth_head(f, ph, pw)
+        finally:
+            seq[3] = act
+    return run
+
+
+def official_model(small: bool, metric: bool, seed: int = 0, ffn: str = "mlp"):
+    """Official DepthAnythingV2: full vits, or a reduced one (D=64, 4 blocks, 2 heads,
+    head width 16) built from the official classes."""
+    torch.manual_seed(seed)
+    if small:
+        m = RefDAv2("vits", features=16, out_channels=[8, 16, 32, 64])
+        m.pretrained = DinoVisionTransformer(
+            img_size=518, patch_size=14, embed_dim=64, depth=4, num_heads=2, mlp_ratio=4,
+            block_fn=partial(NestedTensorBlock, attn_class=MemEffAttention), init_values=1.0,
+            ffn_layer="swiglufused" if ffn == "swiglu" else "mlp", block_chunks=0,
+            num_register_tokens=0, interpolate_antialias=False, interpolate_offset=0.1)
+        m.depth_head = RefDPTHead(64, 16, False, out_channels=[8, 16, 32, 64])
+        m.intermediate_layer_idx = {"vits": [0, 1, 2, 3]}
+    else:
+        m = RefDAv2("vits", features=64, out_channels=[48, 96, 192, 384])
+    randomize_(m, seed + 1)
+    calibrate_(m, m.depth_head.scratch.output_conv2[2], _official_pre(m), metric)
+    if metric:
+        make_official_metric_(m, 20.0)
+    return m.eval()
+
+
+def convert_official(model, tmp_path, name: str, **options):
+    src = tmp_path / name
+    torch.save(model.state_dict(), src)
+    npz, _, cfg = convert_file(src, tmp_path / (name + ".npz"), **options)
+    params, cfg2 = da.load_pretrained(npz)
+    assert cfg2 == cfg
+    return params, cfg
+
+
+_apply = jax.jit(partial(da.apply, return_features=True), static_argnums=1)
+_apply_plain = jax.jit(da.apply, static_argnums=1)
+
+
+def _nhwc(x):
+    return jnp.asarray(x.transpose(0, 2, 3, 1))
+
+
+def _check_official(model, params, cfg, shape, layers):
+    x = np.random.default_rng(sum(shape)).standard_normal(shape).astype(np.float32)
+    enc = model.pretrained
+    captured = []
+
+    def capture(*a, **k):  # record the encoder outputs of the same forward
+        out = type(enc).get_intermediate_layers(enc, *a, **k)
+        captured.append(out)
+        return out
+
+    enc.get_intermediate_layers = capture
+    try:
+        with torch.no_grad():
+            ref = model(torch.from_numpy(x)).numpy()
+    finally:
+        del enc.get_intermediate_layers
+    (feats,) = captured
+    assert len(feats) == len(layers)
+    depth, aux = _apply(params, cfg, _nhwc(x))
+    assert (ref > 0).mean() > 0.3  # the random reference is not dead
+    errs = {"depth": rel_err(depth, ref)}
+    for i, ((tok, cls), (rtok, rcls)) in enumerate(zip(aux["encoder"], feats)):
+        errs[f"tokens{i}"] = rel_err(tok, rtok.numpy())
+        errs[f"cls{i}"] = rel_err(cls, rcls.numpy())
+    print(shape, {k: f"{v:.2e}" for k, v in errs.items()})
+    assert max(errs.values()) <= TOL, errs
+    return depth, aux
+
+
+# -------------------------------------------------------------------------- parity
+
+def test_parity_official_vits_518x700_batch2(tmp_path):
+    """Full ViT-S (relative) at a non-square 518x700 (37x50 grid: the +0.1 offset and the
+    scale-factor coordinate map change even the 37-row axis), batch 2."""
+    m = official_model(small=False, metric=False)
+    params, cfg = convert_official(m, tmp_path, "depth_anything_v2_vits.pth")
+    assert cfg == da.get_config("vits")
+    _check_official(m, params, cfg, (2, 3, 518, 700), [2, 5, 8, 11])
+
+
+@pytest.mark.parametrize("metric,ffn", [(False, "mlp"), (True, "swiglu")])
+def test_parity_official_reduced(tmp_path, metric, ffn):
+    """Reduced official model (D=64, 4 blocks, 2 heads, head width 16), batch 2: relative at
+    182x252 (13x18 grid: bicubic downsampling of the 37x37 position grid) and 518x266
+    (37x19: the 37-row axis is still resampled); metric (x20 m, with vitg's SwiGLU FFN) at
+    518x266."""
+    m = official_model(small=True, metric=metric, ffn=ffn)
+    name = "depth_anything_v2_metric_hypersim_tiny.pth" if metric else "depth_anything_v2_tiny.pth"
+    params, cfg = convert_official(m, tmp_path, name, num_heads=2, layer_idx=[0, 1, 2, 3])
+    assert cfg.metric == metric and cfg.max_depth == (20.0 if metric else 1.0) and cfg.ffn == ffn
+    for shape in [(2, 3, 518, 266)] if metric else [(2, 3, 182, 252), (2, 3, 518, 266)]:
+        _check_official(m, params, cfg, shape, [0, 1, 2, 3])
+
+
+def _hf_model(metric: bool, seed: int = 0):
+    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
+
+    torch.manual_seed(seed)
+    bb = Dinov2Config(hidden_size=64, num_hidden_layers=4, num_attention_heads=2, image_size=518,
+                      patch_size=14, out_indices=[1, 2, 3, 4],
+                      reshape_hidden_states=False, apply_layernorm=True)
+    hc = DepthAnythingConfig(backbone_config=bb, reassemble_hidden_size=64, neck_hidden_sizes=[8, 16, 32, 64],
+                             fusion_hidden_size=16, depth_estimation_type="metric" if metric else "relative",
+                             max_depth=20 if metric else 1)
+    m = DepthAnythingForDepthEstimation(hc).eval()
+    randomize_(m, seed + 1)
+    head = m.head
+    act = head.activation2
+
+    def run_pre(x):
+        head.activation2 = torch.nn.Identity()
+        md, head.max_depth = head.max_depth, 1
+        try:
+            return m(pixel_values=x).predicted_depth
+        finally:
+            head.activation2, head.max_depth = act, md
+
+    calibrate_(m, head.conv3, run_pre, metric)
+    return m
+
+
+@pytest.mark.parametrize("metric", [False, True])
+def test_parity_huggingface(tmp_path, metric):
+    """Hugging Face DepthAnythingForDepthEstimation (small random config built from the HF
+    config classes) through our converter, batch 2: relative from ``save_pretrained`` (hub
+    names, .safetensors + config.json) at 518x266, metric (x20) from a raw ``state_dict``
+    .bin (transformers-5 names) + config.json at 182x252. HF interpolates the position
+    embeddings by size (no +0.1 offset): the converter selects ``pos_interp="size"``."""
+    m = _hf_model(metric)
+    d = tmp_path / "hf"
+    if metric:
+        d.mkdir()
+        torch.save(m.state_dict(), d / "pytorch_model.bin")
+        m.config.to_json_file(str(d / "config.json"))
+        src = d / "pytorch_model.bin"
+    else:
+        m.save_pretrained(str(d))
+        src = d / "model.safetensors"
+    npz, _, cfg = convert_file(src, tmp_path / "hf.npz")
+    params, cfg = da.load_pretrained(npz)
+    assert cfg.pos_interp == "size" and cfg.metric == metric and cfg.layer_idx == (0, 1, 2, 3)
+    for shape in [(2, 3, 182, 252)] if metric else [(2, 3, 518, 266)]:
+        x = np.random.default_rng(sum(shape)).standard_normal(shape).astype(np.float32)
+        with torch.no_grad():
+            ref = m(pixel_values=torch.from_numpy(x)).predicted_depth.numpy()
+            fmaps = m.backbone(pixel_values=torch.from_numpy(x)).feature_maps
+        depth, aux = _apply(params, cfg, _nhwc(x))
+        assert (ref > 0).mean() > 0.3 and ref.std() > 1e-3 * np.abs(ref).max()
+        errs = {"depth": rel_err(depth, ref)}
+        for i, ((tok, cls), fm) in enumerate(zip(aux["encoder"], fmaps)):
+            errs[f"tokens{i}"] = rel_err(tok, fm[:, 1:].numpy())
+            errs[f"cls{i}"] = rel_err(cls, fm[:, 0].numpy())
+        print("hf", metric, shape, {k: f"{v:.2e}" for k, v in errs.items()})
+        assert max(errs.values()) <= TOL, errs
+
+
+@pytest.mark.parametrize("metric", [False, True])
+def test_predict_depth_matches_infer_image(tmp_path, metric):
+    """End to end on a real photograph (skimage chelsea, 300x451 -> 518x784): our jitted
+    preprocessing + forward + align-corners resize vs the official ``infer_image`` (which
+    takes BGR and resizes with cv2.INTER_CUBIC), batch 2 (the image and its mirror)."""
+    import skimage.data
+
+    m = official_model(small=True, metric=metric, seed=3)
+    params, cfg = convert_official(m, tmp_path, "dav2_metric_hypersim.pth" if metric else "dav2.pth",
+                                   num_heads=2, layer_idx=[0, 1, 2, 3])
+    rgb = skimage.data.chelsea()
+    batch = np.stack([rgb, rgb[:, ::-1]])
+    # preprocessing alone (our cubic resize emulates cv2.INTER_CUBIC)
+    ref_in, _ = m.image2tensor(np.ascontiguousarray(rgb[..., ::-1]), 518)
+    ours_in = np.asarray(da.preprocess(rgb)).transpose(0, 3, 1, 2)
+    pre_err = float(np.abs(ours_in - ref_in.numpy()).max())
+    out = np.asarray(da.predict_depth(params, cfg, batch))
+    assert out.shape == (2, 300, 451) and out.dtype == np.float32
+    errs = []
+    for i in range(2):
+        ref = m.infer_image(np.ascontiguousarray(batch[i][..., ::-1]), 518)
+        errs.append(rel_err(out[i], ref))
+    print(f"preprocess max|d|={pre_err:.2e}; predict_depth rel err {errs}")
+    assert pre_err <= 1e-5
+    assert max(errs) <= 1e-4
+
+
+# ---------------------------------------------------------------------- small model API
+
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = da.DepthAnythingConfig(encoder="custom", embed_dim=32, depth=4, num_heads=2,
+                                 layer_idx=(0, 1, 2, 3), features=8, out_channels=(4, 8, 8, 16))
+    params = da.init(jax.random.PRNGKey(0), cfg)
+    # push the random output away from the ReLU kink
+    params["depth_head"]["scratch"]["output_conv2_2"]["bias"] = jnp.ones((1,))
+    return cfg, params
+
+
+def test_hook_in_parent_module_identity_and_addressable_features(tiny):
+    cfg, params = tiny
+    calls = []
+
+    class Scaled(nn.Module):
+        cfg: da.DepthAnythingConfig
+
+        def setup(self):
+            self.dav2 = da.DepthAnythingV2(self.cfg)
+            self.zero_convs = [nn.Conv(self.cfg.features, (1, 1), kernel_init=nn.initializers.zeros)
+                               for _ in range(4)]
+
+        def __call__(self, x):
+            def hook(level, f):
+                calls.append((level, f.shape))
+                return f + self.zero_convs[level - 1](f)
+            return self.dav2(x, hook=hook, return_features=True)
+
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, 56, 84, 3))
+    shapes = jax.eval_shape(Scaled(cfg).init, jax.random.PRNGKey(2), x)["params"]
+    assert set(shapes) == {"dav2", "zero_convs_0", "zero_convs_1", "zero_convs_2", "zero_convs_3"}
+    assert jax.tree_util.tree_structure(shapes["dav2"]) == jax.tree_util.tree_structure(params)
+    pp = {k: {"kernel": jnp.zeros(v["kernel"].shape), "bias": jnp.zeros(v["bias"].shape)}
+          for k, v in shapes.items() if k != "dav2"}  # the zero-init convs
+    pp["dav2"] = params
+    calls.clear()
+    run = jax.jit(Scaled(cfg).apply)
+    out, feats = run({"params": pp}, x)
+    base = _apply_plain(params, cfg, x)
+    np.testing.assert_array_equal(np.asarray(out), np.asarray(base))
+    h, w = 4, 6
+    assert [c[0] for c in calls] == [4, 3, 2, 1]
+    assert [c[1] for c in calls] == [(2, 2, 3, 8), (2, h, w, 8), (2, 2 * h, 2 * w, 8), (2, 4 * h, 4 * w, 8)]
+    assert [f.shape for f in feats["F"]] == [(2, 16, 24, 8), (2, 8, 12, 8), (2, 4, 6, 8), (2, 2, 3, 8)]
+    assert [f.shape for f in feats["F_fused"]] == [(2, 32, 48, 8), (2, 16, 24, 8), (2, 8, 12, 8), (2, 4, 6, 8)]
+    assert feats["pre"].shape == (2, 56, 84)
+    np.testing.assert_array_equal(np.asarray(jax.nn.relu(feats["pre"])), np.asarray(out))
+    # the hook really feeds the fusion: a non-zero scaler changes the output
+    pp["zero_convs_2"] = {"kernel": jnp.full((1, 1, 8, 8), 0.5), "bias": jnp.zeros((8,))}
+    out2, _ = run({"params": pp}, x)
+    assert float(jnp.abs(out2 - base).max()) > 1e-3
+
+
+def test_hook_must_keep_shape(tiny):
+    cfg, params = tiny
+    x = jnp.zeros((1, 28, 28, 3))
+    with pytest.raises(ValueError, match="hook"):
+        jax.jit(partial(da.apply, hook=lambda level, f: f[:, :1]), static_argnums=1)(params, cfg, x)
+
+
+def test_output_scale_multiplies_depth(tiny):
+    cfg, params = tiny
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, 56, 84, 3))
+    base = np.asarray(_apply_plain(params, cfg, x))
+    scaled = np.asarray(_apply_plain(params, cfg, x, output_scale=jnp.array([2.0, 0.5])))
+    np.testing.assert_allclose(scaled[0], 2.0 * base[0], rtol=1e-6)
+    np.testing.assert_allclose(scaled[1], 0.5 * base[1], rtol=1e-6)
+    with pytest.raises(ValueError, match="output_scale"):
+        _apply_plain(params, cfg, x, output_scale=jnp.ones((3,)))
+
+
+def test_bf16_compute_deviation(tiny):
+    cfg, params = tiny
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, 56, 84, 3))
+    f32 = np.asarray(_apply_plain(params, cfg, x))
+    bf = np.asarray(_apply_plain(params, cfg.replace(dtype="bfloat16"), x))
+    assert bf.dtype == np.float32
+    err = rel_err(bf, f32)
+    print(f"bf16 vs f32 rel err {err:.2e}")
+    assert 0 < err < 5e-2
+
+
+def test_predict_depth_traces_once_per_shape(tiny):
+    cfg, params = tiny
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (2, 40, 60, 3), dtype=np.uint8)
+    n0 = da.TRACE_COUNTS["predict_depth"]
+    a = da.predict_depth(params, cfg, img, input_size=28)
+    b = da.predict_depth(params, cfg, rng.integers(0, 256, (2, 40, 60, 3), dtype=np.uint8), input_size=28)
+    assert da.TRACE_COUNTS["predict_depth"] == n0 + 1
+    assert a.shape == b.shape == (2, 40, 60)
+    assert np.isfinite(np.asarray(a)).all()
+    da.predict_depth(params, cfg, img[:1], input_size=28)
+    assert da.TRACE_COUNTS["predict_depth"] == n0 + 2
+    single = da.predict_depth(params, cfg, img[0], input_size=28)
+    assert single.shape == (40, 60)
+    assert da.TRACE_COUNTS["predict_depth"] == n0 + 2  # same [1, H, W, 3] program
+    np.testing.assert_allclose(np.asarray(single), np.asarray(a[0]), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("bad,match", [
+    (np.zeros((40, 60), np.uint8), "shape"),
+    (np.zeros((40, 60, 4), np.uint8), "shape"),
+    (np.zeros((2, 1, 40, 60, 3), np.uint8), "shape"),
+    (np.zeros((0, 60, 3), np.uint8), "empty"),
+    (np.zeros((40, 60, 3), np.int32), "dtype"),
+    (np.zeros((40, 60, 3), bool), "dtype"),
+    ([[1, 2, 3]], "expected an array"),
+])
+def test_predict_depth_rejects_bad_input(tiny, bad, match):
+    cfg, params = tiny
+    with pytest.raises(ValueError, match=match) as e:
+        da.predict_depth(params, cfg, bad)
+    assert "rgb" in str(e.value)
+
+
+def test_apply_rejects_bad_sizes(tiny):
+    cfg, params = tiny
+    with pytest.raises(ValueError, match="multiples of 14"):
+        da.apply(params, cfg, jnp.zeros((1, 30, 28, 3)))
+    with pytest.raises(ValueError, match=r"\[B, H, W, 3\]"):
+        da.apply(params, cfg, jnp.zeros((28, 28, 3)))
+
+
+def test_load_pretrained_rejects_other_checkpoints(tmp_path, tiny):
+    from singref6d_jax.convert.common import save_npz
+
+    cfg, params = tiny
+    save_npz(tmp_path / "loftr.npz", {"w": np.zeros(3)}, {"a": 1}, kind="loftr")
+    with pytest.raises(ValueError, match="kind"):
+        da.load_pretrained(tmp_path / "loftr.npz")
+    bad = jax.tree_util.tree_map(np.asarray, params)
+    del bad["pretrained"]["blocks_1"]["ls2"]
+    bad["pretrained"]["norm"]["scale"] = np.zeros(7, np.float32)
+    save_npz(tmp_path / "bad.npz", bad, cfg.to_dict(), kind=da.CHECKPOINT_KIND)
+    with pytest.raises(CheckpointMismatchError) as e:
+        da.load_pretrained(tmp_path / "bad.npz")
+    assert "pretrained/blocks_1/ls2/gamma" in str(e.value) and "pretrained/norm/scale" in str(e.value)

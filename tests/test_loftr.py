@@ -33,7 +33,8 @@ from singref6d_jax.matching.padded import Matches
 from singref6d_jax.models.loftr import TRACE_COUNT, LoFTRConfig, apply, init, match
 from singref6d_jax.models.loftr.depth_fusion import (normalize_depth_features,
                                                      normalize_depth_input)
-from singref6d_jax.models.loftr.position_encoding import sine_position_encoding
+from singref6d_jax.models.loftr.position_encoding import (frequency_exponent, sine_position_encoding,
+                                                          sine_position_encoding_jnp)
 
 jax.config.update("jax_default_matmul_precision", "highest")
 torch.set_num_threads(2)
@@ -202,6 +203,10 @@ def test_position_encoding_matches_kornia_both_variants():
         ref = PositionEncodingSine(256, max_shape=(30, 40), temp_bug_fix=tbf).pe[0].permute(1, 2, 0).numpy()
         ours = sine_position_encoding(256, 30, 40, tbf)
         assert np.abs(ours - ref).max() <= 1e-5
+        # the traced variant the model uses (exponent as a run-time value)
+        traced = jax.jit(lambda e: sine_position_encoding_jnp(256, 30, 40, e))(
+            jnp.float32(frequency_exponent(256, tbf)))
+        assert np.abs(np.asarray(traced) - ref).max() <= 1e-5
     # the two variants really differ (the flag matters)
     assert np.abs(sine_position_encoding(256, 30, 40, True) - sine_position_encoding(256, 30, 40, False)).max() > 0.1
 
@@ -371,6 +376,16 @@ def test_no_match_outside_masks_and_empty_mask(small_params):
         outside_plain += int((~(_lookup(m0[b], p0) & _lookup(m1[b], p1))).sum())
     assert outside_plain > 0, "without masks some matches land outside: the test has power"
     ours_matches(masked)   # slot layout: valid first, sorted
+    # the depth-aware path honours the masks too (depth statistics are taken inside them)
+    yy3 = np.broadcast_to(yy, (B, H, W))
+    depth = jnp.asarray((0.5 + 0.004 * yy3).astype(np.float32))
+    cd = dataclasses.replace(SMALL_CFG, depth_fusion="add", depth_weight=0.5)
+    md = match(small_params, cd, i0, i1, jnp.asarray(m0), jnp.asarray(m1), depth, depth)
+    dv = np.asarray(md.valid)
+    assert dv.sum() > 0
+    for b in range(B):
+        assert _lookup(m0[b], np.asarray(md.kpts0)[b][dv[b]]).all()
+        assert _lookup(m1[b], np.asarray(md.kpts1)[b][dv[b]]).all()
 
     empty = np.zeros((B, H, W), bool)
     e = match(small_params, SMALL_CFG, i0, i1, jnp.asarray(empty), jnp.asarray(m1))
@@ -396,10 +411,11 @@ def test_depth_fusion_zero_weight_equals_plain_and_positive_weight_differs(small
         got = match(small_params, c0, i0, i1, depth0=d0, depth1=d1)
         for a, b in zip(got, plain):
             assert np.array_equal(np.asarray(a), np.asarray(b)), f"{fusion}, w=0 must equal plain"
-    c1 = dataclasses.replace(SMALL_CFG, depth_fusion="add", depth_weight=0.5)
-    got = match(small_params, c1, i0, i1, depth0=d0, depth1=d1)
-    assert all(np.isfinite(np.asarray(a, np.float32)).all() for a in got)
-    assert not np.array_equal(np.asarray(got.kpts1), np.asarray(plain.kpts1))
+    for fusion in ("add", "pe"):   # the weight is a run-time value: no recompilation
+        c1 = dataclasses.replace(SMALL_CFG, depth_fusion=fusion, depth_weight=0.5)
+        got = match(small_params, c1, i0, i1, depth0=d0, depth1=d1)
+        assert all(np.isfinite(np.asarray(a, np.float32)).all() for a in got)
+        assert not np.array_equal(np.asarray(got.kpts1), np.asarray(plain.kpts1)), fusion
 
 
 def test_depth_input_normalisation_properties():

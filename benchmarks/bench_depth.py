@@ -17,57 +17,15 @@ import argparse
 import os
 import sys
 import time
-import types
 
 import numpy as np
 
 
-def import_official():
-    """The official class, imported with a stand-in ``torchvision.transforms.Compose``."""
-    added = []
-    if "torchvision.transforms" not in sys.modules:
-        tv, tr = types.ModuleType("torchvision"), types.ModuleType("torchvision.transforms")
+def build_reference(seed: int = 0, metric: bool = False):
+    """The official ViT-S model with the parity tests' seeded random weights."""
+    from singref6d_jax.convert.references import official_dav2
 
-        class Compose:
-            def __init__(self, transforms):
-                self.transforms = list(transforms)
-
-            def __call__(self, x):
-                for t in self.transforms:
-                    x = t(x)
-                return x
-
-        tr.Compose = Compose
-        tv.transforms = tr
-        sys.modules.update({"torchvision": tv, "torchvision.transforms": tr})
-        added = ["torchvision", "torchvision.transforms"]
-    try:
-        from depth_anything_v2.dpt import DepthAnythingV2
-    finally:
-        for k in added:
-            sys.modules.pop(k, None)
-    return DepthAnythingV2
-
-
-def build_reference(seed: int = 0):
-    import torch
-
-    torch.manual_seed(seed)
-    m = import_official()("vits", features=64, out_channels=[48, 96, 192, 384]).eval()
-    g = torch.Generator().manual_seed(seed + 1)
-    with torch.no_grad():
-        for n, p in m.named_parameters():
-            r = torch.randn(p.shape, generator=g)
-            if n.endswith("gamma"):
-                p.copy_(1.0 + 0.3 * r)
-            elif "norm" in n and n.endswith("weight"):
-                p.copy_(1.0 + 0.2 * r)
-            elif p.ndim >= 2 and "token" not in n and "pos" not in n:
-                fan_in = p.shape[0] if ("resize_layers.0" in n or "resize_layers.1" in n) else p[0].numel()
-                p.copy_(r / fan_in ** 0.5)
-            else:
-                p.copy_(0.5 * r)
-    return m
+    return official_dav2(small=False, metric=metric, seed=seed)
 
 
 def sgemm_rates(n: int = 2048, reps: int = 5) -> tuple[float, float]:

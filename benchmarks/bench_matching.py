@@ -15,7 +15,6 @@ separately.
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
 import os
 import statistics
@@ -27,22 +26,6 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-
-def _kornia_model(seed: int):
-    import torch
-    from kornia.feature.loftr.loftr import LoFTR, default_cfg
-    torch.manual_seed(seed)
-    m = LoFTR(pretrained=None, config=copy.deepcopy(default_cfg)).eval()
-    g = torch.Generator().manual_seed(seed + 1)
-    with torch.no_grad():
-        for mod in m.modules():
-            if isinstance(mod, torch.nn.BatchNorm2d):
-                mod.weight.uniform_(0.5, 1.5, generator=g)
-                mod.bias.normal_(0.0, 0.1, generator=g)
-                mod.running_mean.normal_(0.0, 0.1, generator=g)
-                mod.running_var.uniform_(0.5, 2.0, generator=g)
-    return m
 
 
 def _flops_torch(model, x0, x1) -> float:
@@ -79,9 +62,10 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
 
     from singref6d_jax.convert.loftr import convert_checkpoint, load_pretrained
+    from singref6d_jax.convert.references import kornia_loftr
     from singref6d_jax.models.loftr.loftr import _dynamic, _forward_jit, _static_cfg, match
 
-    km = _kornia_model(0)
+    km = kornia_loftr(seed=0)
     km.coarse_matching.thr = args.threshold
     with tempfile.TemporaryDirectory() as tmp:
         src = Path(tmp) / "outdoor_ds.ckpt"

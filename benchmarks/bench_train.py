@@ -30,7 +30,6 @@ import subprocess
 import sys
 import threading
 import time
-import types
 
 import numpy as np
 
@@ -112,30 +111,14 @@ def bench_jax(args) -> dict:
     return out
 
 
-def _import_torch_dav2():
-    if "torchvision.transforms" not in sys.modules:
-        tv = types.ModuleType("torchvision")
-        trm = types.ModuleType("torchvision.transforms")
-
-        class Compose:  # the one name the official package imports from torchvision
-            def __init__(self, transforms):
-                self.transforms = list(transforms)
-
-        trm.Compose = Compose
-        tv.transforms = trm
-        sys.modules["torchvision"] = tv
-        sys.modules["torchvision.transforms"] = trm
-    import depth_anything_v2.dpt as dpt
-
-    return dpt
-
-
 def bench_torch(args) -> dict:
     import torch
     import torch.nn.functional as F
 
     torch.set_num_threads(os.cpu_count() or 1)
-    dpt = _import_torch_dav2()
+    from singref6d_jax.convert.references import import_official_dav2
+
+    dpt = import_official_dav2()
     feats = {"vits": (64, [48, 96, 192, 384]), "vitb": (128, [96, 192, 384, 768]),
              "vitl": (256, [256, 512, 1024, 1024])}[args.encoder]
     idx = {"vits": [2, 5, 8, 11], "vitb": [2, 5, 8, 11], "vitl": [4, 11, 17, 23]}[args.encoder]

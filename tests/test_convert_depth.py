@@ -3,51 +3,21 @@
 from __future__ import annotations
 
 import json
-import sys
-import types
 
 import numpy as np
 import pytest
+import torch
 
 from singref6d_jax.convert import depth as cd
 from singref6d_jax.convert.common import CheckpointMismatchError
+from singref6d_jax.convert.references import import_official_dav2
 from singref6d_jax.models import depth_anything as da
-
-torch = pytest.importorskip("torch")
-
-
-def _official_class():
-    """``depth_anything_v2.dpt.DepthAnythingV2`` imported with a stand-in
-    ``torchvision.transforms.Compose`` (removed from ``sys.modules`` again afterwards)."""
-    added = []
-    if "torchvision.transforms" not in sys.modules:
-        tv, tr = types.ModuleType("torchvision"), types.ModuleType("torchvision.transforms")
-
-        class Compose:  # the only torchvision name the official package uses
-            def __init__(self, transforms):
-                self.transforms = list(transforms)
-
-            def __call__(self, x):
-                for t in self.transforms:
-                    x = t(x)
-                return x
-
-        tr.Compose = Compose
-        tv.transforms = tr
-        sys.modules.update({"torchvision": tv, "torchvision.transforms": tr})
-        added = ["torchvision", "torchvision.transforms"]
-    try:
-        from depth_anything_v2.dpt import DepthAnythingV2
-    finally:
-        for k in added:
-            sys.modules.pop(k, None)
-    return DepthAnythingV2
 
 
 @pytest.fixture(scope="module")
 def vits_state_dict():
     torch.manual_seed(0)
-    m = _official_class()("vits", features=64, out_channels=[48, 96, 192, 384])
+    m = import_official_dav2().DepthAnythingV2("vits", features=64, out_channels=[48, 96, 192, 384])
     return {k: v.detach().clone() for k, v in m.state_dict().items()}
 
 

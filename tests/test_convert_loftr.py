@@ -3,7 +3,6 @@ temp_bug_fix sidecar, strict key checks."""
 
 from __future__ import annotations
 
-import copy
 import json
 
 import jax
@@ -13,11 +12,11 @@ import pytest
 import torch
 
 from kornia.feature.loftr.loftr import LoFTR as KLoFTR
-from kornia.feature.loftr.loftr import default_cfg as KDEFAULT
 
 from singref6d_jax.convert.common import CheckpointMismatchError
 from singref6d_jax.convert.loftr import (convert_checkpoint, convert_state_dict, infer_temp_bug_fix,
                                          load_pretrained, main, torch_layout)
+from singref6d_jax.convert.references import kornia_loftr, kornia_loftr_config
 from singref6d_jax.models.loftr import LoFTRConfig, init
 
 jax.config.update("jax_default_matmul_precision", "highest")
@@ -27,21 +26,8 @@ SMALL = LoFTRConfig(initial_dim=32, block_dims=(32, 48, 64))
 
 
 def small_kornia(seed=0):
-    kc = copy.deepcopy(KDEFAULT)
-    kc["resnetfpn"] = {"initial_dim": 32, "block_dims": [32, 48, 64]}
-    kc["coarse"]["d_model"] = 64
-    kc["fine"]["d_model"] = 32
-    torch.manual_seed(seed)
-    m = KLoFTR(pretrained=None, config=kc).eval()
-    g = torch.Generator().manual_seed(seed + 1)
-    with torch.no_grad():
-        for mod in m.modules():
-            if isinstance(mod, torch.nn.BatchNorm2d):
-                mod.weight.uniform_(0.5, 1.5, generator=g)
-                mod.bias.normal_(0.0, 0.2, generator=g)
-                mod.running_mean.normal_(0.0, 0.5, generator=g)
-                mod.running_var.uniform_(0.2, 3.0, generator=g)
-    return m
+    # wide BatchNorm statistics so that folding errors would show
+    return kornia_loftr(kornia_loftr_config(small=True), seed, bn_stats=(0.2, 0.5, 0.2, 3.0))
 
 
 @pytest.fixture(scope="module")

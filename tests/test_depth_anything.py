@@ -1,15 +1,13 @@
 """Depth-Anything-V2 parity with the official PyTorch code and with Hugging Face, through our
 converter; preprocessing + infer_image end to end; hooks; bad input; trace-once.
 
-Reference models are seeded random inits (real weights cannot be downloaded here). The
-official package imports torchvision only for ``Compose``: a tiny stand-in module is put in
-``sys.modules`` before importing it (torchvision is not installed).
+Reference models are seeded random inits (real weights cannot be downloaded here), built by
+:mod:`singref6d_jax.convert.references` (which also imports the official package with a
+stand-in for the one torchvision name it uses).
 """
 
 from __future__ import annotations
 
-import sys
-import types
 from functools import partial
 
 import numpy as np
@@ -17,49 +15,13 @@ import pytest
 
 import jax
 import jax.numpy as jnp
+import flax.linen as nn
+import torch
 
-
-def _import_official():
-    """Import the official package with a stand-in ``torchvision.transforms.Compose``; the
-    stand-in is removed from ``sys.modules`` afterwards (``dpt`` keeps its reference), so
-    that e.g. transformers never mistakes it for a real torchvision."""
-    saved = {k: sys.modules.get(k) for k in ("torchvision", "torchvision.transforms")}
-    tv = types.ModuleType("torchvision")
-    tr = types.ModuleType("torchvision.transforms")
-
-    class Compose:
-        def __init__(self, transforms):
-            self.transforms = list(transforms)
-
-        def __call__(self, x):
-            for t in self.transforms:
-                x = t(x)
-            return x
-
-    tr.Compose = Compose
-    tv.transforms = tr
-    if saved["torchvision.transforms"] is None:
-        sys.modules["torchvision"] = tv
-        sys.modules["torchvision.transforms"] = tr
-    try:
-        import depth_anything_v2.dpt as dpt
-        from depth_anything_v2.dinov2 import DinoVisionTransformer
-        from depth_anything_v2.dinov2_layers import MemEffAttention, NestedTensorBlock
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                sys.modules.pop(k, None)
-    return dpt.DepthAnythingV2, dpt.DPTHead, DinoVisionTransformer, MemEffAttention, NestedTensorBlock
-
-
-torch = pytest.importorskip("torch")
-RefDAv2, RefDPTHead, DinoVisionTransformer, MemEffAttention, NestedTensorBlock = _import_official()
-
-import flax.linen as nn  # noqa: E402
-
-from singref6d_jax.convert.common import CheckpointMismatchError  # noqa: E402
-from singref6d_jax.convert.depth import convert_file  # noqa: E402
-from singref6d_jax.models import depth_anything as da  # noqa: E402
+from singref6d_jax.convert.common import CheckpointMismatchError
+from singref6d_jax.convert.depth import convert_file
+from singref6d_jax.convert.references import calibrate_, official_dav2, randomize_
+from singref6d_jax.models import depth_anything as da
 
 jax.config.update("jax_default_matmul_precision", "highest")
 TOL = 1e-5
@@ -71,87 +33,9 @@ def rel_err(a, ref):
     return float(np.abs(a - ref).max() / np.abs(ref).max())
 
 
-# ------------------------------------------------------------------ reference builders
-
-def randomize_(model: "torch.nn.Module", seed: int) -> None:
-    """Seeded random weights with non-trivial biases, norms and layer scales."""
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for n, p in model.named_parameters():
-            r = torch.randn(p.shape, generator=g)
-            if n.endswith(("gamma", "lambda1")):
-                p.copy_(1.0 + 0.3 * r)
-            elif "norm" in n and n.endswith("weight"):
-                p.copy_(1.0 + 0.2 * r)
-            elif p.ndim >= 2 and "token" not in n and "pos" not in n:
-                convt = ("resize_layers.0" in n or "resize_layers.1" in n
-                         or "reassemble_stage.layers.0.resize" in n or "reassemble_stage.layers.1.resize" in n)
-                fan_in = p.shape[0] if convt else p[0].numel()
-                p.copy_(r / fan_in ** 0.5)
-            else:
-                p.copy_(0.5 * r)
-
-
-def calibrate_(model, final_conv, run_pre, metric: bool) -> None:
-    """Shift the last conv's bias so that the random model's output is not dead (ReLU) or
-    saturated (sigmoid): mean(pre) -> +1 std (relative) or 0 (metric)."""
-    x = torch.from_numpy(np.random.default_rng(123).standard_normal((1, 3, 98, 126)).astype(np.float32))
-    with torch.no_grad():
-        pre = run_pre(x)
-        shift = pre.mean() - (0.0 if metric else pre.std())
-        final_conv.bias -= shift
-
-
-def make_official_metric_(model, max_depth: float) -> None:
-    """The official ``metric_depth`` variant: Sigmoid as the last head layer, x max_depth."""
-    model.depth_head.scratch.output_conv2[3] = torch.nn.Sigmoid()
-    model.max_depth = max_depth
-
-    def forward(self, x):
-        ph, pw = x.shape[-2] // 14, x.shape[-1] // 14
-        f = self.pretrained.get_intermediate_layers(x, self.intermediate_layer_idx[self.encoder],
-                                                    return_class_token=True)
-        return (self.depth_head(f, ph, pw) * self.max_depth).squeeze(1)
-
-    model.forward = types.MethodType(forward, model)
-
-
-def _official_pre(model):
-    seq = model.depth_head.scratch.output_conv2
-    act = seq[3]
-
-    def run(x):
-        seq[3] = torch.nn.Identity()
-        try:
-            ph, pw = x.shape[-2] // 14, x.shape[-1] // 14
-            f = model.pretrained.get_intermediate_layers(x, model.intermediate_layer_idx[model.encoder],
-                                                         return_class_token=True)
-            return model.depth_head(f, ph, pw)
-        finally:
-            seq[3] = act
-    return run
-
-
 def official_model(small: bool, metric: bool, seed: int = 0, ffn: str = "mlp"):
-    """Official DepthAnythingV2: full vits, or a reduced one (D=64, 4 blocks, 2 heads,
-    head width 16) built from the official classes."""
-    torch.manual_seed(seed)
-    if small:
-        m = RefDAv2("vits", features=16, out_channels=[8, 16, 32, 64])
-        m.pretrained = DinoVisionTransformer(
-            img_size=518, patch_size=14, embed_dim=64, depth=4, num_heads=2, mlp_ratio=4,
-            block_fn=partial(NestedTensorBlock, attn_class=MemEffAttention), init_values=1.0,
-            ffn_layer="swiglufused" if ffn == "swiglu" else "mlp", block_chunks=0,
-            num_register_tokens=0, interpolate_antialias=False, interpolate_offset=0.1)
-        m.depth_head = RefDPTHead(64, 16, False, out_channels=[8, 16, 32, 64])
-        m.intermediate_layer_idx = {"vits": [0, 1, 2, 3]}
-    else:
-        m = RefDAv2("vits", features=64, out_channels=[48, 96, 192, 384])
-    randomize_(m, seed + 1)
-    calibrate_(m, m.depth_head.scratch.output_conv2[2], _official_pre(m), metric)
-    if metric:
-        make_official_metric_(m, 20.0)
-    return m.eval()
+    """Official DepthAnythingV2 with seeded random weights (see convert/references.py)."""
+    return official_dav2(small=small, metric=metric, seed=seed, ffn=ffn, max_depth=20.0)
 
 
 def convert_official(model, tmp_path, name: str, **options):

@@ -24,11 +24,10 @@ import numpy as np
 import pytest
 import torch
 
-from kornia.feature.loftr.loftr import LoFTR as KLoFTR
-from kornia.feature.loftr.loftr import default_cfg as KDEFAULT
 from kornia.feature.loftr.utils.position_encoding import PositionEncodingSine
 
 from singref6d_jax.convert.loftr import convert_checkpoint, load_pretrained, main as convert_main
+from singref6d_jax.convert.references import kornia_loftr, kornia_loftr_config
 from singref6d_jax.matching.padded import Matches
 from singref6d_jax.models.loftr import TRACE_COUNT, LoFTRConfig, apply, init, match
 from singref6d_jax.models.loftr.depth_fusion import (normalize_depth_features,
@@ -45,33 +44,11 @@ SMALL = {"initial_dim": 32, "block_dims": [32, 48, 64]}
 # ----------------------------------------------------------------------------- helpers
 
 def kornia_cfg(small: bool, tbf: bool, thr: float = 0.0) -> dict:
-    kc = copy.deepcopy(KDEFAULT)
-    kc["match_coarse"]["thr"] = thr
-    kc["coarse"]["temp_bug_fix"] = tbf
-    if small:
-        kc["resnetfpn"] = dict(SMALL)
-        kc["coarse"]["d_model"] = SMALL["block_dims"][2]
-        kc["fine"]["d_model"] = SMALL["block_dims"][0]
-    return kc
+    return kornia_loftr_config(small=small, temp_bug_fix=tbf, thr=thr)
 
 
 def kornia_model(kc: dict, seed: int) -> torch.nn.Module:
-    """kornia LoFTR with its own seeded init, then random BatchNorm affine + running stats
-    and random LayerNorm affine (so BN folding and every parameter kind are exercised)."""
-    torch.manual_seed(seed)
-    m = KLoFTR(pretrained=None, config=kc).eval()
-    g = torch.Generator().manual_seed(seed + 1)
-    with torch.no_grad():
-        for mod in m.modules():
-            if isinstance(mod, torch.nn.BatchNorm2d):
-                mod.weight.uniform_(0.5, 1.5, generator=g)
-                mod.bias.normal_(0.0, 0.1, generator=g)
-                mod.running_mean.normal_(0.0, 0.1, generator=g)
-                mod.running_var.uniform_(0.5, 2.0, generator=g)
-            elif isinstance(mod, torch.nn.LayerNorm):
-                mod.weight.uniform_(0.5, 1.5, generator=g)
-                mod.bias.normal_(0.0, 0.1, generator=g)
-    return m
+    return kornia_loftr(kc, seed)
 
 
 def kornia_run(model, x0, x1, **extra):

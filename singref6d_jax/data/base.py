@@ -24,7 +24,7 @@ __all__ = [
     "ObjId", "SceneId", "DatasetError", "MissingFileError", "InstanceRecord", "FrameRecord",
     "Frame", "ObjectInfo", "FrameSource", "InMemorySource", "DepthDataset", "split_scenes",
     "build_frame",
-    "read_rgb", "read_depth_raw", "read_mask", "require_file", "check_rotation",
+    "read_rgb", "read_depth_raw", "read_mask", "require_file", "check_rotation", "select_scenes",
     "D_MIN", "D_MAX",
 ]
 
@@ -47,6 +47,19 @@ def require_file(path: str, what: str) -> str:
     if not os.path.exists(path):
         raise MissingFileError(f"{what}: missing file or directory {path}")
     return path
+
+
+def select_scenes(found: Sequence[str], scenes, where: str) -> list:
+    """The scenes to use: all ``found`` ones when ``scenes`` is None, else ``scenes`` (each
+    must be among ``found``). Raises :class:`MissingFileError` naming the missing scenes,
+    or when there are none."""
+    use = list(found) if scenes is None else list(scenes)
+    missing = [s for s in use if s not in found]
+    if missing:
+        raise MissingFileError(f"scenes: {missing} missing under {where} (found {list(found)})")
+    if not use:
+        raise MissingFileError(f"{where}: no scene directories")
+    return use
 
 
 def check_rotation(R: np.ndarray, where: str, tol: float = 1e-3) -> np.ndarray:

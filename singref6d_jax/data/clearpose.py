@@ -32,7 +32,7 @@ import numpy as np
 from singref6d_jax.data.base import (DatasetError, Frame, FrameRecord, InstanceRecord,
                                      MissingFileError, ObjectInfo, build_frame,
                                      check_rotation, read_depth_raw, read_mask, read_rgb,
-                                     require_file)
+                                     require_file, select_scenes)
 
 __all__ = ["ClearPoseDataset", "load_clearpose_metadata"]
 
@@ -98,16 +98,7 @@ class ClearPoseDataset:
                 for sc in sorted(os.listdir(p), key=_natural):
                     if os.path.isdir(os.path.join(p, sc)) and re.fullmatch(r"scene\d+", sc):
                         found.append(f"{sd}/{sc}")
-        if scenes is None:
-            use = found
-        else:
-            use = list(scenes)
-            missing = [s for s in use if s not in found]
-            if missing:
-                raise MissingFileError(f"scenes: {missing} missing under {self.root} "
-                                       f"(found {found})")
-        if not use:
-            raise MissingFileError(f"{self.root}: no setK/sceneM directories")
+        use = select_scenes(found, scenes, f"{self.root} (setK/sceneM)")
         self.depth_kind = depth
         self.counts = {"scenes": len(use), "frames": 0, "instances": 0,
                        "images_without_metadata": 0, "frames_skipped_by_step": 0,

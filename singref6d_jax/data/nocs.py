@@ -42,7 +42,7 @@ import numpy as np
 from singref6d_jax.data.base import (DatasetError, Frame, FrameRecord, InstanceRecord,
                                      MissingFileError, ObjectInfo, build_frame,
                                      check_rotation, read_depth_raw, read_mask, read_rgb,
-                                     require_file)
+                                     require_file, select_scenes)
 
 __all__ = ["NOCSDataset", "REAL275_K", "NOCS_CLASSES", "NOCS_SYMMETRIC_CLASSES",
            "parse_meta", "read_nocs_depth"]
@@ -120,16 +120,7 @@ class NOCSDataset:
                            else os.path.join(self.root, "obj_models", split))
         found = sorted((d for d in os.listdir(sdir) if os.path.isdir(os.path.join(sdir, d))),
                        key=_natural)
-        if scenes is None:
-            use = found
-        else:
-            use = list(scenes)
-            missing = [s for s in use if s not in found]
-            if missing:
-                raise MissingFileError(f"scenes: {missing} missing under {sdir} "
-                                       f"(found {found})")
-        if not use:
-            raise MissingFileError(f"{sdir}: no scene directories")
+        use = select_scenes(found, scenes, sdir)
         self.obj_classes: dict[str, int] = {}
         self.counts = {"scenes": len(use), "frames": 0, "instances": 0,
                        "instances_without_gt": 0, "frames_without_instances": 0}

@@ -7,6 +7,8 @@ seeded, converted through our converters), the same synthetic pairs and 256x256 
   for B = 1 and B = 8, with a per-stage breakdown (each stage jitted on its own);
 * reference: official DAv2 (PyTorch eager) on both crops + kornia LoFTR (RGB: kornia has no
   depth-aware mode) + Open3D correspondence RANSAC, run on the crops ours produced;
+* coarse threshold 0 in both matchers (with random weights the default 0.2 would leave
+  kornia without matches, skipping its fine stage and RANSAC);
 * reference cache: 8 queries against ONE reference, with and without
   ``encode_reference`` (the PyTorch reference recomputes the reference for each query).
 
@@ -73,9 +75,9 @@ def main(argv=None):
     import torch
 
     from bench_depth import build_reference
-    from bench_matching import _kornia_model
     from singref6d_jax.convert.depth import convert_state_dict as convert_dav2
     from singref6d_jax.convert.loftr import convert_state_dict as convert_loftr
+    from singref6d_jax.convert.references import kornia_loftr, kornia_loftr_config
     from singref6d_jax.models import depth_anything as dav2
     from singref6d_jax.models import singref_depth as sd
     from singref6d_jax.models.loftr import loftr
@@ -85,13 +87,16 @@ def main(argv=None):
 
     jax.config.update("jax_default_matmul_precision", "highest")
     torch.set_grad_enabled(False)
-    ref_dav2 = build_reference(0)
+    ref_dav2 = build_reference(0, metric=True)
     dparams, dcfg = convert_dav2(ref_dav2.state_dict(), encoder="vits")
-    dcfg = dcfg.replace(metric=True, max_depth=19.0)
+    dcfg = dcfg.replace(metric=True, max_depth=20.0)   # the reference is metric x20 too
     mcfg = sd.SingRefDepthConfig(depth=dcfg)
     scaler = sd.init(jax.random.PRNGKey(0), mcfg, depth_params=dparams)["scaler"]
-    kor = _kornia_model(0)
-    lcfg = loftr.LoFTRConfig(num_slots=1024)
+    # coarse threshold 0 in both: random weights give low confidences, and with the default
+    # 0.2 kornia would return (almost) no matches and skip the fine stage and RANSAC; this
+    # way both run every stage on all mutual-nearest-neighbour matches, as with real weights
+    kor = kornia_loftr(kornia_loftr_config(thr=0.0), seed=0)
+    lcfg = loftr.LoFTRConfig(num_slots=1024, threshold=0.0)
     lparams = convert_loftr({k: v.numpy() for k, v in kor.state_dict().items()}, lcfg)
     params = {"depth": jax.tree_util.tree_map(jax.numpy.asarray, dparams), "scaler": scaler,
               "matcher": jax.tree_util.tree_map(jax.numpy.asarray, lparams)}
@@ -105,6 +110,7 @@ def main(argv=None):
         pairs = _pairs(B)
         batch = _batch(pairs)
         med, first = _time(lambda: infer(params, batch, cfg)["T_query"], a.repeats)
+        n_ours = float(np.asarray(infer(params, batch, cfg)["matches"].valid).sum(-1).mean())
         # per-stage: encode (crop + depth + LoFTR features) for one side, matching, pose
         q_in = (batch["query_rgb"], batch["query_mask"], batch["K_query"], None)
         enc_d = jax.jit(lambda p, *x: pl._encode_side(p, *x, cfg.replace(matcher="sift")))
@@ -116,7 +122,7 @@ def main(argv=None):
                                        enc["mask"], enc["mask"]), a.repeats)
         ours = {"B": B, "ours_s": med, "ours_pairs_per_s": B / med, "compile_s": first - med,
                 "depth_one_side_s": t_depth, "encode_one_side_s": t_feat,
-                "match_s": t_match}
+                "match_s": t_match, "matches_per_pair": n_ours}
         if not a.skip_reference:
             ours.update(_reference(ref_dav2, kor, params, batch, cfg, a.repeats))
         rows.append(ours)
@@ -136,11 +142,12 @@ def main(argv=None):
         line = (f"B={r['B']}: ours {r['ours_s']:.2f} s ({r['ours_pairs_per_s']:.3f} pairs/s, "
                 f"compile {r['compile_s']:.1f} s; depth/side {r['depth_one_side_s']:.2f} s, "
                 f"crop+depth+features/side {r['encode_one_side_s']:.2f} s, "
-                f"match {r['match_s']:.2f} s)")
+                f"match {r['match_s']:.2f} s; {r['matches_per_pair']:.0f} matches/pair)")
         if "ref_s" in r:
             line += (f"; reference {r['ref_s']:.2f} s ({r['B'] / r['ref_s']:.3f} pairs/s; "
                      f"depth {r['ref_depth_s']:.2f}, loftr {r['ref_loftr_s']:.2f}, "
-                     f"ransac {r['ref_ransac_s']:.3f}); ratio ref/ours "
+                     f"ransac {r['ref_ransac_s']:.3f}; {r['ref_matches_per_pair']:.0f} matches/pair); "
+                     f"ratio ref/ours "
                      f"{r['ref_s'] / r['ours_s']:.2f}x, ref/ours-with-cache "
                      f"{r['ref_s'] / (with_cache * r['B'] / 8):.2f}x")
         print(line)
@@ -200,12 +207,13 @@ def _reference(ref_dav2, kor, params, batch, cfg, repeats):
                 o3d.pipelines.registration.TransformationEstimationPointToPoint(False), 3, [],
                 o3d.pipelines.registration.RANSACConvergenceCriteria(100000, 0.999))
         t3 = time.perf_counter()
-        return t3 - t0, t1 - t0, t2 - t1, t3 - t2
+        return t3 - t0, t1 - t0, t2 - t1, t3 - t2, len(k0) / B
 
     run()
     ts = [run() for _ in range(repeats)]
     med = lambda i: statistics.median(t[i] for t in ts)
-    return {"ref_s": med(0), "ref_depth_s": med(1), "ref_loftr_s": med(2), "ref_ransac_s": med(3)}
+    return {"ref_s": med(0), "ref_depth_s": med(1), "ref_loftr_s": med(2), "ref_ransac_s": med(3),
+            "ref_matches_per_pair": med(4)}
 
 
 if __name__ == "__main__":

@@ -95,7 +95,7 @@ class DepthAnythingConfig:
     patch_size: int = 14
     input_size: int = 518
     dtype: str = "float32"
-    attn_q_chunk: int = 128
+    attn_q_chunk: int = 512
 
     def __post_init__(self):
         object.__setattr__(self, "layer_idx", tuple(int(i) for i in self.layer_idx))

@@ -68,8 +68,10 @@ class DinoV2Config:
       layer_norm_eps: LayerNorm epsilon (1e-6).
       dtype: compute dtype name, ``"float32"`` or ``"bfloat16"`` (params stay float32;
         LayerNorm statistics and the softmax are computed in float32).
-      attn_q_chunk: attention is computed for this many query rows at a time (a speed
-        knob, numerically equivalent; ``0`` = all at once).
+      attn_q_chunk: attention is computed one image and at most this many query rows at a
+        time, in balanced chunks (a speed knob, numerically equivalent; ``0`` = the whole
+        batch at once). 512 = 3 steps of 457 rows per image at 518x518, the fastest we
+        measured on a 2-core CPU (see benchmarks/RESULTS.md).
     """
 
     embed_dim: int = 384
@@ -83,7 +85,7 @@ class DinoV2Config:
     interpolate_offset: float = 0.1
     layer_norm_eps: float = 1e-6
     dtype: str = "float32"
-    attn_q_chunk: int = 128
+    attn_q_chunk: int = 512
 
     def __post_init__(self):
         for name in ("embed_dim", "depth", "num_heads", "patch_size", "pos_grid"):
@@ -179,7 +181,7 @@ def _attend(q, k, v, dtype):
 class _Attention(nn.Module):
     num_heads: int
     dtype: jnp.dtype = jnp.float32
-    q_chunk: int = 128
+    q_chunk: int = 512
 
     @nn.compact
     def __call__(self, x):
@@ -192,18 +194,30 @@ class _Attention(nn.Module):
         q = qkv[0] * jnp.asarray(hd ** -0.5, self.dtype)
         k, v = qkv[1], qkv[2]
         c = self.q_chunk
-        if c <= 0 or n <= c:
-            o = _attend(q, k, v, self.dtype)
+        if c <= 0 or (n <= c and b == 1):
+            o = _attend(q, k, v, self.dtype).transpose(0, 2, 1, 3).reshape(b, n, d)
         else:
-            # Queries in chunks of ``c`` rows (a sequential map): each chunk's [B, H, c, N]
-            # logits stay in cache through max / exp / sum / p@v instead of streaming an
-            # N x N matrix through memory three times (~20% faster attention on 2 cores).
+            # A sequential map over (image, chunk of ``c`` query rows): each step's
+            # [H, c, N] logits stay in cache through max / exp / sum / p@v instead of
+            # streaming N x N matrices through memory three times. One image per step keeps
+            # the working set independent of the batch size (with all images in one step,
+            # batch 2 already overflowed the last-level cache and ran slower per image).
             nc = -(-n // c)
+            c = -(-n // nc)          # balanced chunks: at most nc - 1 padded rows
             qp = jnp.pad(q, ((0, 0), (0, 0), (0, nc * c - n), (0, 0)))
-            qp = qp.reshape(b, self.num_heads, nc, c, hd).transpose(2, 0, 1, 3, 4)
-            o = jax.lax.map(lambda qq: _attend(qq, k, v, self.dtype), qp)
-            o = o.transpose(1, 2, 0, 3, 4).reshape(b, self.num_heads, nc * c, hd)[:, :, :n]
-        o = o.transpose(0, 2, 1, 3).reshape(b, n, d)
+            qp = qp.reshape(b, self.num_heads, nc, c, hd).transpose(0, 2, 1, 3, 4)
+            qp = qp.reshape(b * nc, self.num_heads, c, hd)
+            idx = jnp.repeat(jnp.arange(b), nc)
+
+            def step(args):
+                qq, i = args
+                kk = jax.lax.dynamic_index_in_dim(k, i, 0, keepdims=True)
+                vv = jax.lax.dynamic_index_in_dim(v, i, 0, keepdims=True)
+                return _attend(qq[None], kk, vv, self.dtype)[0]
+
+            o = jax.lax.map(step, (qp, idx))                      # [b * nc, H, c, hd]
+            o = o.reshape(b, nc, self.num_heads, c, hd).transpose(0, 1, 3, 2, 4)
+            o = o.reshape(b, nc * c, d)[:, :n]
         return _Dense(d, self.dtype, name="proj")(o)
 
 

@@ -282,6 +282,25 @@ def test_bf16_compute_deviation(tiny):
     assert 0 < err < 5e-2
 
 
+@pytest.mark.parametrize("B,chunk", [(1, 5), (3, 7), (3, 2)])
+def test_attention_chunking_equals_unchunked(tiny, B, chunk):
+    """Query-chunked attention (balanced chunks per image; unrolled for few steps, a loop
+    for many) computes the same depth and encoder tokens as whole-batch attention.
+    56x84 -> 4x6 patches + class token = 25 tokens: chunk 5 -> 5 steps (unrolled), chunk 7 ->
+    4 chunks of 7/7/7/4 rows x 3 images = 12 steps (unrolled), chunk 2 -> 13 x 3 = 39 steps
+    (the loop, with padded rows)."""
+    cfg, params = tiny
+    x = jax.random.normal(jax.random.PRNGKey(B), (B, 56, 84, 3))
+    ref_d, ref_f = _apply(params, cfg.replace(attn_q_chunk=0), x)
+    d, f = _apply(params, cfg.replace(attn_q_chunk=chunk), x)
+    assert rel_err(d, ref_d) <= 1e-6
+    for (t, c), (rt, rc) in zip(f["encoder"], ref_f["encoder"]):
+        assert rel_err(t, rt) <= 1e-6 and rel_err(c, rc) <= 1e-6
+    # both code paths are covered: only the 39-step case runs as a loop
+    jaxpr = str(jax.make_jaxpr(lambda xx: da.apply(params, cfg.replace(attn_q_chunk=chunk), xx))(x))
+    assert ("scan" in jaxpr) == (B * -(-25 // chunk) > 32)
+
+
 def test_predict_depth_traces_once_per_shape(tiny):
     cfg, params = tiny
     rng = np.random.default_rng(0)

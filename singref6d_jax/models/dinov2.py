@@ -165,6 +165,11 @@ class _LayerScale(nn.Module):
         return x * g.astype(self.dtype)
 
 
+# attention steps (images x query chunks) up to which the chunk loop is unrolled: covers
+# batch 8 at 518x518 (24 steps; 4.6% faster than the loop, compile 6.1 s instead of 2.7 s)
+_MAX_UNROLLED = 32
+
+
 def _attend(q, k, v, dtype):
     """softmax(q k^T) v for one query chunk: ``q [B, H, c, hd]``, ``k, v [B, H, N, hd]``.
 
@@ -197,27 +202,36 @@ class _Attention(nn.Module):
         if c <= 0 or (n <= c and b == 1):
             o = _attend(q, k, v, self.dtype).transpose(0, 2, 1, 3).reshape(b, n, d)
         else:
-            # A sequential map over (image, chunk of ``c`` query rows): each step's
-            # [H, c, N] logits stay in cache through max / exp / sum / p@v instead of
-            # streaming N x N matrices through memory three times. One image per step keeps
-            # the working set independent of the batch size (with all images in one step,
-            # batch 2 already overflowed the last-level cache and ran slower per image).
+            # One image and one chunk of at most ``c`` query rows at a time (balanced
+            # chunks): each step's [H, c, N] logits go through max / exp / sum / p@v while
+            # they are still in cache, instead of streaming N x N matrices through memory
+            # three times, and the step size does not grow with the batch (with all images
+            # in each step, batch 8 ran 15% slower per image than batch 1).
             nc = -(-n // c)
-            c = -(-n // nc)          # balanced chunks: at most nc - 1 padded rows
-            qp = jnp.pad(q, ((0, 0), (0, 0), (0, nc * c - n), (0, 0)))
-            qp = qp.reshape(b, self.num_heads, nc, c, hd).transpose(0, 2, 1, 3, 4)
-            qp = qp.reshape(b * nc, self.num_heads, c, hd)
-            idx = jnp.repeat(jnp.arange(b), nc)
+            c = -(-n // nc)          # balanced: the last chunk is at most nc - 1 rows shorter
+            if b * nc <= _MAX_UNROLLED:
+                # few steps: static slices, unrolled -- XLA:CPU may run the independent steps
+                # concurrently (3-5% faster than the loop below at 518x518, batch 1-8)
+                rows = [jnp.concatenate([_attend(q[i:i + 1, :, j:j + c], k[i:i + 1], v[i:i + 1],
+                                                 self.dtype) for j in range(0, n, c)], axis=2)
+                        for i in range(b)]
+                o = jnp.concatenate(rows, axis=0).transpose(0, 2, 1, 3).reshape(b, n, d)
+            else:
+                # many steps (large batches): a sequential loop keeps the program small
+                qp = jnp.pad(q, ((0, 0), (0, 0), (0, nc * c - n), (0, 0)))
+                qp = qp.reshape(b, self.num_heads, nc, c, hd).transpose(0, 2, 1, 3, 4)
+                qp = qp.reshape(b * nc, self.num_heads, c, hd)
+                idx = jnp.repeat(jnp.arange(b), nc)
 
-            def step(args):
-                qq, i = args
-                kk = jax.lax.dynamic_index_in_dim(k, i, 0, keepdims=True)
-                vv = jax.lax.dynamic_index_in_dim(v, i, 0, keepdims=True)
-                return _attend(qq[None], kk, vv, self.dtype)[0]
+                def step(args):
+                    qq, i = args
+                    kk = jax.lax.dynamic_index_in_dim(k, i, 0, keepdims=True)
+                    vv = jax.lax.dynamic_index_in_dim(v, i, 0, keepdims=True)
+                    return _attend(qq[None], kk, vv, self.dtype)[0]
 
-            o = jax.lax.map(step, (qp, idx))                      # [b * nc, H, c, hd]
-            o = o.reshape(b, nc, self.num_heads, c, hd).transpose(0, 1, 3, 2, 4)
-            o = o.reshape(b, nc * c, d)[:, :n]
+                o = jax.lax.map(step, (qp, idx))                  # [b * nc, H, c, hd]
+                o = o.reshape(b, nc, self.num_heads, c, hd).transpose(0, 1, 3, 2, 4)
+                o = o.reshape(b, nc * c, d)[:, :n]
         return _Dense(d, self.dtype, name="proj")(o)
 
 

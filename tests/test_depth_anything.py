@@ -33,11 +33,6 @@ def rel_err(a, ref):
     return float(np.abs(a - ref).max() / np.abs(ref).max())
 
 
-def official_model(small: bool, metric: bool, seed: int = 0, ffn: str = "mlp"):
-    """Official DepthAnythingV2 with seeded random weights (see convert/references.py)."""
-    return official_dav2(small=small, metric=metric, seed=seed, ffn=ffn, max_depth=20.0)
-
-
 def convert_official(model, tmp_path, name: str, **options):
     src = tmp_path / name
     torch.save(model.state_dict(), src)
@@ -89,7 +84,7 @@ def _check_official(model, params, cfg, shape, layers):
 def test_parity_official_vits_518x700_batch2(tmp_path):
     """Full ViT-S (relative) at a non-square 518x700 (37x50 grid: the +0.1 offset and the
     scale-factor coordinate map change even the 37-row axis), batch 2."""
-    m = official_model(small=False, metric=False)
+    m = official_dav2(small=False, metric=False)
     params, cfg = convert_official(m, tmp_path, "depth_anything_v2_vits.pth")
     assert cfg == da.get_config("vits")
     _check_official(m, params, cfg, (2, 3, 518, 700), [2, 5, 8, 11])
@@ -101,7 +96,7 @@ def test_parity_official_reduced(tmp_path, metric, ffn):
     182x252 (13x18 grid: bicubic downsampling of the 37x37 position grid) and 518x266
     (37x19: the 37-row axis is still resampled); metric (x20 m, with vitg's SwiGLU FFN) at
     518x266."""
-    m = official_model(small=True, metric=metric, ffn=ffn)
+    m = official_dav2(small=True, metric=metric, ffn=ffn)
     name = "depth_anything_v2_metric_hypersim_tiny.pth" if metric else "depth_anything_v2_tiny.pth"
     params, cfg = convert_official(m, tmp_path, name, num_heads=2, layer_idx=[0, 1, 2, 3])
     assert cfg.metric == metric and cfg.max_depth == (20.0 if metric else 1.0) and cfg.ffn == ffn
@@ -178,7 +173,7 @@ def test_predict_depth_matches_infer_image(tmp_path, metric):
     takes BGR and resizes with cv2.INTER_CUBIC), batch 2 (the image and its mirror)."""
     import skimage.data
 
-    m = official_model(small=True, metric=metric, seed=3)
+    m = official_dav2(small=True, metric=metric, seed=3)
     params, cfg = convert_official(m, tmp_path, "dav2_metric_hypersim.pth" if metric else "dav2.pth",
                                    num_heads=2, layer_idx=[0, 1, 2, 3])
     rgb = skimage.data.chelsea()

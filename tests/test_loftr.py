@@ -47,10 +47,6 @@ def kornia_cfg(small: bool, tbf: bool, thr: float = 0.0) -> dict:
     return kornia_loftr_config(small=small, temp_bug_fix=tbf, thr=thr)
 
 
-def kornia_model(kc: dict, seed: int) -> torch.nn.Module:
-    return kornia_loftr(kc, seed)
-
-
 def kornia_run(model, x0, x1, **extra):
     """Full kornia forward; returns (outputs, intermediates)."""
     st = {}
@@ -211,7 +207,7 @@ def test_parity_full_240x320_outdoor_via_cli(tmp_path):
     """Official architecture, 240x320, batch 2, temp_bug_fix=False inferred from the file
     name (outdoor_ds.ckpt, Lightning layout), default fine buckets."""
     kc = kornia_cfg(small=False, tbf=False)
-    km = kornia_model(kc, seed=0)
+    km = kornia_loftr(kc, seed=0)
     params, cfg = convert_via_file(km, tmp_path, "outdoor_ds.ckpt")
     assert cfg.temp_bug_fix is False
     cfg = dataclasses.replace(cfg, threshold=0.0, depth_fusion="none")
@@ -238,7 +234,7 @@ SMALL_ARCH = LoFTRConfig(initial_dim=32, block_dims=(32, 48, 64))
 def small_kornia_converted(tmp_path_factory):
     """One reduced-width kornia model, converted once through our file converter."""
     kc = kornia_cfg(small=True, tbf=False)
-    km = kornia_model(kc, seed=11)
+    km = kornia_loftr(kc, seed=11)
     params, cfg = convert_via_file(km, tmp_path_factory.mktemp("small"), "loftr_outdoor.ckpt",
                                    cfg=SMALL_ARCH)
     assert cfg.temp_bug_fix is False      # inferred from the name

@@ -105,6 +105,14 @@ def calibrate_(model, final_conv, run_pre, metric: bool) -> None:
         final_conv.bias -= shift
 
 
+def _head_output(model, x):
+    """The official forward up to the head output ``[B, 1, H, W]`` (before ``max_depth``)."""
+    ph, pw = x.shape[-2] // 14, x.shape[-1] // 14
+    f = model.pretrained.get_intermediate_layers(x, model.intermediate_layer_idx[model.encoder],
+                                                 return_class_token=True)
+    return model.depth_head(f, ph, pw)
+
+
 def make_official_metric_(model, max_depth: float) -> None:
     """Turn an official relative model into the official ``metric_depth`` variant: a
     Sigmoid as the last head layer and the output multiplied by ``max_depth``."""
@@ -114,10 +122,7 @@ def make_official_metric_(model, max_depth: float) -> None:
     model.max_depth = max_depth
 
     def forward(self, x):
-        ph, pw = x.shape[-2] // 14, x.shape[-1] // 14
-        f = self.pretrained.get_intermediate_layers(x, self.intermediate_layer_idx[self.encoder],
-                                                    return_class_token=True)
-        return (self.depth_head(f, ph, pw) * self.max_depth).squeeze(1)
+        return (_head_output(self, x) * self.max_depth).squeeze(1)
 
     model.forward = types.MethodType(forward, model)
 
@@ -132,10 +137,7 @@ def _official_pre(model):
     def run(x):
         seq[3] = torch.nn.Identity()
         try:
-            ph, pw = x.shape[-2] // 14, x.shape[-1] // 14
-            f = model.pretrained.get_intermediate_layers(x, model.intermediate_layer_idx[model.encoder],
-                                                         return_class_token=True)
-            return model.depth_head(f, ph, pw)
+            return _head_output(model, x)
         finally:
             seq[3] = act
     return run

@@ -199,7 +199,7 @@ class _Attention(nn.Module):
         q = qkv[0] * jnp.asarray(hd ** -0.5, self.dtype)
         k, v = qkv[1], qkv[2]
         c = self.q_chunk
-        if c <= 0 or (n <= c and b == 1):
+        if c <= 0:
             o = _attend(q, k, v, self.dtype).transpose(0, 2, 1, 3).reshape(b, n, d)
         else:
             # One image and one chunk of at most ``c`` query rows at a time (balanced

@@ -6,7 +6,7 @@ full :func:`singref6d_jax.infer` pipeline and the evaluation scripts.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -14,6 +14,9 @@ import jax.numpy as jnp
 from singref6d_jax.geometry import backproject_points, compose_query_pose
 from singref6d_jax.matching.padded import Matches
 from singref6d_jax.pose import PoseResult, RansacConfig, ransac
+from singref6d_jax.roi import sample_nearest
+from singref6d_jax import status as st
+from singref6d_jax.verify import VerifyConfig, View, make_verifier
 
 __all__ = ["sample_depth", "matches_to_points", "pose_from_matches", "QueryPose"]
 
@@ -22,12 +25,7 @@ def sample_depth(depth: jax.Array, uv: jax.Array) -> jax.Array:
     """Nearest-pixel depth at ``uv`` (``[N, 2]`` (u, v)) from ``depth`` ``[H, W]``; 0 outside
     the image. Nearest (not bilinear) so that points at silhouettes never mix object and
     background depth."""
-    H, W = depth.shape
-    col = jnp.round(uv[..., 0]).astype(jnp.int32)
-    row = jnp.round(uv[..., 1]).astype(jnp.int32)
-    inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
-    z = depth[jnp.clip(row, 0, H - 1), jnp.clip(col, 0, W - 1)]
-    return jnp.where(inside, z, 0.0)
+    return sample_nearest(depth, uv[..., 0], uv[..., 1])
 
 
 def matches_to_points(m: Matches, depth0, depth1, K0, K1):
@@ -58,18 +56,37 @@ class QueryPose(NamedTuple):
 
 
 def pose_from_matches(key, m: Matches, depth_q, depth_r, K_q, K_r, T_ref,
-                      cfg: RansacConfig = RansacConfig()) -> QueryPose:
+                      cfg: RansacConfig = RansacConfig(), *, mask_q=None, mask_r=None,
+                      gray_q=None, gray_r=None, verify: Optional[VerifyConfig] = None
+                      ) -> QueryPose:
     """Solve the query pose of one pair (``vmap`` for batches).
 
     Args:
       key: PRNG key. m: matches (kpts0 = query, kpts1 = reference), ``N`` slots.
       depth_q, depth_r: ``[Hq, Wq]``, ``[Hr, Wr]`` metric depth (m, 0 invalid).
       K_q, K_r: ``[3, 3]``. T_ref: ``[4, 4]`` reference object->camera pose.
+      mask_q, mask_r: ``[Hq, Wq]``, ``[Hr, Wr]`` object masks (needed with ``verify``).
+      gray_q, gray_r: optional gray images of the same sizes (the photometric check).
+      verify: :class:`~singref6d_jax.verify.VerifyConfig` to check the hypotheses densely
+        against both views' depth and masks (:mod:`singref6d_jax.verify`), or None.
     Returns:
       :class:`QueryPose`; where the solve is invalid ``T_q2r`` is identity and
-      ``T_query = T_ref`` (a finite placeholder; check ``solve.valid``).
+      ``T_query = T_ref`` (a finite placeholder; check ``solve.valid`` / ``solve.status``).
+      ``solve.status`` distinguishes ``too_few_matches`` (fewer than 3 valid matches) from
+      ``no_depth_at_matches`` (matches, but fewer than 3 with depth on both sides).
     """
     p_q, p_r, ok = matches_to_points(m, depth_q, depth_r, K_q, K_r)
-    res = ransac(key, p_q, p_r, ok, jnp.where(ok, jnp.maximum(m.score, 1e-3), 0.0), cfg)
+    verifier = None
+    if verify is not None:
+        if mask_q is None or mask_r is None:
+            raise ValueError("mask_q / mask_r: got None, expected the object masks for "
+                             "dense verification")
+        verifier = make_verifier(jax.random.fold_in(key, 1), View(depth_q, mask_q, K_q, gray_q),
+                                 View(depth_r, mask_r, K_r, gray_r), verify)
+    res = ransac(key, p_q, p_r, ok, jnp.where(ok, jnp.maximum(m.score, 1e-3), 0.0), cfg,
+                 verify=verifier)
+    n_m = jnp.sum(m.valid)
+    no_depth = (res.status == st.TOO_FEW_MATCHES) & (n_m >= 3)
+    res = res._replace(status=jnp.where(no_depth, st.NO_DEPTH_AT_MATCHES, res.status))
     T_query = compose_query_pose(res.T, T_ref)
     return QueryPose(T_query, res.T, res, p_q, p_r, ok)

@@ -20,6 +20,7 @@ import numpy as np
 
 __all__ = [
     "check_intrinsics",
+    "check_rigid_pose",
     "backproject_points",
     "backproject_depth",
     "project",
@@ -35,25 +36,127 @@ __all__ = [
 ]
 
 
-def check_intrinsics(K, name: str = "K") -> np.ndarray:
-    """Validate (host side) intrinsics of shape ``[..., 3, 3]``.
+def _first(bad: np.ndarray, batch_shape) -> tuple[int, str] | None:
+    """First flagged item of a flat ``[N]`` bool array: ``(flat index, "[i, j]")`` (the
+    index string is ``""`` for an unbatched array), or ``None`` when nothing is flagged."""
+    if not np.any(bad):
+        return None
+    i = int(np.argmax(bad))
+    if not batch_shape:
+        return i, ""
+    return i, "[" + ", ".join(str(int(j)) for j in np.unravel_index(i, batch_shape)) + "]"
 
-    Raises ``ValueError`` naming ``name`` for a wrong shape, non-finite entries or a
-    singular matrix (``fx * fy == 0``). Returns ``K`` as a float32 NumPy array.
+
+def _g(x) -> str:
+    return format(float(x), ".6g")
+
+
+def _row(v) -> str:
+    return "[" + ", ".join(_g(x) for x in v) + "]"
+
+
+def _check_finite(M: np.ndarray, batch, name: str, what: str) -> None:
+    hit = _first(~np.all(np.isfinite(M), axis=(-2, -1)), batch)
+    if hit is not None:
+        i, idx = hit
+        r, c = (int(j) for j in np.argwhere(~np.isfinite(M[i]))[0])
+        raise ValueError(f"{name}{idx}: got a non-finite entry ({name}{idx}[{r}, {c}] = "
+                         f"{M[i, r, c]}), expected {what}")
+
+
+def check_intrinsics(K, name: str = "K") -> np.ndarray:
+    """Validate (host side) pinhole intrinsics of shape ``[..., 3, 3]``.
+
+    ``K = [[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` must be finite, with focal lengths
+    ``fx = K[..., 0, 0] > 0`` and ``fy = K[..., 1, 1] > 0`` (pixels) and last row
+    ``[0, 0, 1]`` (within ``1e-6``); the skew ``s`` and the principal point are free, and a
+    singular matrix is rejected.
+
+    Raises ``ValueError`` naming ``name`` (with the batch index for a batched ``K``, e.g.
+    ``K_query[2]``), the offending value and what was expected. Returns ``K`` as a float32
+    NumPy array.
     """
     K = np.asarray(K)
     if K.ndim < 2 or K.shape[-2:] != (3, 3):
         raise ValueError(f"{name}: got shape {K.shape}, expected [..., 3, 3] intrinsics")
     if not np.issubdtype(K.dtype, np.floating) and not np.issubdtype(K.dtype, np.integer):
         raise ValueError(f"{name}: got dtype {K.dtype}, expected a real floating dtype")
-    K = K.astype(np.float32)
-    if not np.all(np.isfinite(K)):
-        raise ValueError(f"{name}: got non-finite entries, expected finite intrinsics")
-    det = np.abs(np.linalg.det(K.astype(np.float64)))
-    if np.any(det < 1e-12):
-        raise ValueError(f"{name}: got a singular matrix (|det| = {det.min():.3g}), "
-                         "expected invertible intrinsics (fx, fy != 0)")
-    return K
+    batch = K.shape[:-2]
+    M = K.astype(np.float64).reshape((-1, 3, 3))
+    _check_finite(M, batch, name, "finite intrinsics")
+    for label, r in (("fx", 0), ("fy", 1)):
+        hit = _first(~(M[:, r, r] > 0), batch)
+        if hit is not None:
+            i, idx = hit
+            raise ValueError(f"{name}{idx}: got {label} = K[{r}, {r}] = {_g(M[i, r, r])}, "
+                             f"expected a positive focal length ({label} > 0, pixels)")
+    hit = _first(np.max(np.abs(M[:, 2] - np.array([0.0, 0.0, 1.0])), axis=-1) > 1e-6, batch)
+    if hit is not None:
+        i, idx = hit
+        raise ValueError(f"{name}{idx}: got last row {_row(M[i, 2])}, expected [0, 0, 1] "
+                         "(pinhole intrinsics [[fx, s, cx], [0, fy, cy], [0, 0, 1]])")
+    det = np.abs(np.linalg.det(M))
+    hit = _first(det < 1e-12, batch)
+    if hit is not None:
+        i, idx = hit
+        raise ValueError(f"{name}{idx}: got a singular matrix (|det| = {det[i]:.3g}), "
+                         "expected invertible intrinsics")
+    return K.astype(np.float32)
+
+
+def check_rigid_pose(T, name: str = "T", tol: float = 1e-4) -> np.ndarray:
+    """Validate (host side) rigid transforms ``[..., 4, 4]`` (e.g. ``T_ref``: object ->
+    camera, metres).
+
+    Required of every pose of the batch:
+
+    * finite entries;
+    * bottom row ``[0, 0, 0, 1]`` (within ``1e-6``);
+    * an orthonormal rotation block ``R = T[:3, :3]``: ``max |R^T R - I| <= tol``
+      (elementwise, computed in float64). The default ``tol = 1e-4`` accepts rotations
+      stored in float32 or written with 6 significant digits (their deviation is
+      ~1e-6 or less) and rejects any visible scale or shear (a scale ``1 + e`` deviates by
+      ``~2e``);
+    * a proper rotation, ``|det(R) - 1| <= tol``: ``det(R) = -1`` (a mirror image) is
+      reported as a reflection.
+
+    Raises ``ValueError`` naming ``name`` (with the batch index for a batch, e.g.
+    ``T_ref[1]``), the measured deviation and what was expected. Returns ``T`` as a float32
+    NumPy array.
+    """
+    T = np.asarray(T)
+    if T.ndim < 2 or T.shape[-2:] != (4, 4):
+        raise ValueError(f"{name}: got shape {T.shape}, expected [..., 4, 4] rigid transforms")
+    if not np.issubdtype(T.dtype, np.floating) and not np.issubdtype(T.dtype, np.integer):
+        raise ValueError(f"{name}: got dtype {T.dtype}, expected a real floating dtype")
+    tol = float(tol)
+    if not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol: got {tol!r}, expected a positive tolerance")
+    batch = T.shape[:-2]
+    M = T.astype(np.float64).reshape((-1, 4, 4))
+    _check_finite(M, batch, name, "a finite rigid transform")
+    hit = _first(np.max(np.abs(M[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])), axis=-1) > 1e-6,
+                 batch)
+    if hit is not None:
+        i, idx = hit
+        raise ValueError(f"{name}{idx}: got bottom row {_row(M[i, 3])}, expected "
+                         "[0, 0, 0, 1] (a rigid transform [[R, t], [0, 0, 0, 1]])")
+    R = M[:, :3, :3]
+    dev = np.max(np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)), axis=(-2, -1))
+    det = np.linalg.det(R)
+    hit = _first(dev > tol, batch)
+    if hit is not None:
+        i, idx = hit
+        raise ValueError(f"{name}{idx}: got a rotation block that is not orthonormal "
+                         f"(max |R^T R - I| = {_g(dev[i])}, det(R) = {_g(det[i])}), expected "
+                         f"a rotation matrix (max |R^T R - I| <= {tol:g}: no scale or shear)")
+    hit = _first(np.abs(det - 1.0) > tol, batch)
+    if hit is not None:
+        i, idx = hit
+        what = "a reflection" if det[i] < 0 else "an improper rotation"
+        raise ValueError(f"{name}{idx}: got {what} (det(R) = {_g(det[i])}), expected a "
+                         f"proper rotation with det(R) = +1 (within {tol:g})")
+    return T.astype(np.float32)
 
 
 def backproject_points(uv: jax.Array, z: jax.Array, K: jax.Array) -> jax.Array:

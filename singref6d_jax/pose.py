@@ -18,40 +18,57 @@ Failure is a value: ``valid=False`` with an identity pose, never NaN.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 
+from singref6d_jax import status as st
 from singref6d_jax.geometry import se3
 
 __all__ = ["RansacConfig", "PoseResult", "weighted_procrustes", "spectral_filter", "ransac",
-           "solve_pose", "check_correspondences"]
+           "solve_pose", "check_correspondences", "span_ratio", "Verifier"]
 
 
 @dataclass(frozen=True)
 class RansacConfig:
     """Static RANSAC settings (hashable: pass as a static argument).
 
-    Attributes:
+    Hypotheses and refinement:
       num_hypotheses: number of 3-point hypotheses, all evaluated in parallel.
       inlier_threshold: residual (metres) below which a correspondence is an inlier.
       refine_iters: IRLS iterations on the inliers of the best hypothesis (0 = none).
-      min_inliers: fewer inliers than this -> ``valid=False``.
       prefilter: ``None`` or ``"spectral"`` (see :func:`spectral_filter`).
       spectral_sigma: length-difference scale (metres) of the compatibility kernel.
       spectral_keep: keep correspondences whose spectral score >= this fraction of the max.
       min_sample_area: a 3-point sample whose triangle area (m²) is below this, in either
         point set, is degenerate and gets no vote.
+      top_k: with a dense verifier (:func:`ransac` ``verify=``), every hypothesis is scored
+        densely and this many of the best are refined and scored again; the verifier picks
+        the winner.
+
+    Acceptance (a pose is ``valid`` only if all hold; the defaults were chosen from the
+    false-valid / false-invalid counts on the synthetic evaluation sets, see
+    ``benchmarks/RESULTS.md``):
+      min_inliers: at least this many inliers (absolute count).
+      min_inlier_fraction: at least this fraction of the valid correspondences are inliers.
+      min_span: the inliers span the object: the square root of the second-largest
+        eigenvalue of their covariance (their extent across the dominant direction) is at
+        least this fraction of the square root of the largest eigenvalue of all valid
+        ``src`` points' covariance (the object's extent, as seen by the matches). Rejects
+        inliers on a line or on a small patch, which leave a rotation (nearly) unobservable.
     """
     num_hypotheses: int = 1024
     inlier_threshold: float = 0.01
     refine_iters: int = 5
     min_inliers: int = 3
+    min_inlier_fraction: float = 0.15
+    min_span: float = 0.05
     prefilter: str | None = None
     spectral_sigma: float = 0.01
     spectral_keep: float = 0.1
     min_sample_area: float = 1e-8
+    top_k: int = 16
 
     def __post_init__(self):
         if self.num_hypotheses < 1:
@@ -62,6 +79,13 @@ class RansacConfig:
             raise ValueError(f"prefilter: got {self.prefilter!r}, expected None or 'spectral'")
         if self.min_inliers < 3:
             raise ValueError(f"min_inliers: got {self.min_inliers}, expected >= 3")
+        if not 0.0 <= self.min_inlier_fraction <= 1.0:
+            raise ValueError(f"min_inlier_fraction: got {self.min_inlier_fraction}, "
+                             "expected a fraction in [0, 1]")
+        if not 0.0 <= self.min_span <= 1.0:
+            raise ValueError(f"min_span: got {self.min_span}, expected a fraction in [0, 1]")
+        if self.top_k < 1:
+            raise ValueError(f"top_k: got {self.top_k}, expected >= 1")
 
 
 class PoseResult(NamedTuple):
@@ -70,11 +94,16 @@ class PoseResult(NamedTuple):
     T: ``[..., 4, 4]`` src->dst transform (identity where ``valid`` is False).
     inliers: ``[..., N]`` bool inlier mask under the final ``T`` (all False if invalid).
     num_inliers: ``[...]`` int32. valid: ``[...]`` bool.
+    status: ``[...]`` int32 :mod:`singref6d_jax.status` code (``OK`` iff valid).
+    confidence: ``[...]`` float32 in [0, 1]: the verifier's score of the pose when a
+      verifier is given, else the inlier fraction; 0 where not valid.
     """
     T: jax.Array
     inliers: jax.Array
     num_inliers: jax.Array
     valid: jax.Array
+    status: jax.Array
+    confidence: jax.Array
 
 
 def check_correspondences(src, dst, valid=None):
@@ -201,30 +230,49 @@ def _sample_triplets(key: jax.Array, n_valid: jax.Array, num: int) -> jax.Array:
     return jnp.stack([i0, i1, i2], -1)
 
 
-def _spans_plane(p: jax.Array, mask: jax.Array) -> jax.Array:
-    """True when the masked points are not (near-)collinear: the second eigenvalue of their
-    covariance exceeds 1e-6 of the first. A rotation about a line is unobservable."""
+def _spread(p: jax.Array, mask: jax.Array) -> jax.Array:
+    """Eigenvalues (ascending, ``[3]``) of the covariance of the masked points ``p [N, 3]``."""
     w = mask.astype(jnp.float32)
     n = jnp.maximum(jnp.sum(w), 1.0)
     mu = jnp.sum(p * w[:, None], 0) / n
     x = (p - mu) * w[:, None]
-    ev = jnp.linalg.eigvalsh(jnp.matmul(x.T, x, precision="highest") / n)   # ascending
-    return (ev[1] > 1e-6 * ev[2]) & (ev[2] > 0)
+    return jnp.maximum(jnp.linalg.eigvalsh(jnp.matmul(x.T, x, precision="highest") / n), 0.0)
 
 
-def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig) -> PoseResult:
-    N = src.shape[0]
-    valid = valid & jnp.all(jnp.isfinite(src), -1) & jnp.all(jnp.isfinite(dst), -1)
-    src = jnp.where(valid[:, None], src, 0.0)
-    dst = jnp.where(valid[:, None], dst, 0.0)
-    if cfg.prefilter == "spectral":
-        sc = spectral_filter(src, dst, valid, sigma=cfg.spectral_sigma)
-        keep = valid & (sc >= cfg.spectral_keep)
-        valid_s = jnp.where(jnp.sum(keep) >= 3, keep, valid)
-    else:
-        valid_s = valid
+def span_ratio(p: jax.Array, inliers: jax.Array, valid: jax.Array) -> jax.Array:
+    """How well the inliers span the object: ``sqrt(λ2(inliers) / λ3(valid))`` with ``λ2`` the
+    second-largest eigenvalue of the inliers' covariance and ``λ3`` the largest of all valid
+    points' covariance. ~0 for inliers on a line or a small patch; about 0.3-1 for inliers
+    spread over a compact object. Unbatched (``[N, 3]``, ``[N]``, ``[N]``)."""
+    ev_in = _spread(p, inliers)
+    ev_all = _spread(p, valid)
+    return jnp.sqrt(ev_in[1] / jnp.maximum(ev_all[2], 1e-20))
+
+
+class Verifier(NamedTuple):
+    """A dense check of candidate poses, built by :func:`singref6d_jax.verify.make_verifier`
+    (any object with these three fields works; everything must be traceable).
+
+    score: ``score(T [K, 4, 4], inlier_fraction [K]) -> (rank [K], confidence [K],
+      accept [K] bool)``: rank orders candidates (higher is better), confidence in [0, 1],
+      accept says whether the candidate passes the dense check on its own.
+    refine: ``refine(T [K, 4, 4]) -> [r*K, 4, 4]`` (e.g. dense ICP; identity is fine): the
+      candidates, possibly with refined copies appended as ``r - 1`` more blocks of ``K``.
+    hypotheses: ``[G, 4, 4]`` extra candidate poses that need no matches (e.g. from the two
+      object point clouds), or ``None``.
+    strong: ``[K] -> bool`` on the confidence: high enough to accept a candidate that has
+      too little match support (used for ``hypotheses`` when matches are too few).
+    """
+    score: Callable
+    refine: Callable
+    hypotheses: Optional[jax.Array]
+    strong: Callable
+
+
+def _msac_hypotheses(key, src, dst, valid, valid_s, cfg: RansacConfig):
+    """``num_hypotheses`` 3-point hypotheses among ``valid_s`` and their MSAC scores over
+    ``valid``: ``(T [H, 4, 4], score [H])`` (``-inf`` for degenerate samples)."""
     n_valid = jnp.sum(valid_s).astype(jnp.int32)
-
     # Valid entries first (stable), so uniform indices in [0, n_valid) hit valid entries.
     order = jnp.argsort(~valid_s, stable=True)
     idx = order[_sample_triplets(key, n_valid, cfg.num_hypotheses)]       # [H, 3]
@@ -246,34 +294,105 @@ def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig) -> PoseResul
     # MSAC score (Torr & Zisserman 2000): each valid correspondence contributes
     # 1 - min(r²/th², 1), i.e. an inlier count that also prefers smaller inlier residuals.
     gain = jnp.where(valid[None], 1.0 - jnp.minimum(r2 * (1.0 / (th * th)), 1.0), 0.0)
-    score = jnp.where(ok, jnp.sum(gain, -1), -jnp.inf)
-    best = jnp.argmax(score)
-    T = Th[best]
-    any_ok = jnp.any(ok)
+    return Th, jnp.where(ok, jnp.sum(gain, -1), -jnp.inf)
 
-    # IRLS refinement on the inliers with Geman–McClure weights.
-    def refine(_, carry):
-        T, _ = carry
+
+def _irls(T, src, dst, valid, weight, cfg: RansacConfig):
+    """Iteratively-reweighted least squares (Geman–McClure) on the inliers of ``T``."""
+    th = cfg.inlier_threshold
+
+    def refine(_, T):
         r2 = _residuals_sq(T, src, dst)
         inl_w = valid & (r2 < th * th)
         w = inl_w * weight * (th * th / (th * th + r2)) ** 2
         Tn, okn = weighted_procrustes(src, dst, w)
-        use = okn & (jnp.sum(inl_w) >= 3)
-        return jnp.where(use, Tn, T), use
+        return jnp.where(okn & (jnp.sum(inl_w) >= 3), Tn, T)
 
     if cfg.refine_iters > 0:
-        T, _ = jax.lax.fori_loop(0, cfg.refine_iters, refine, (T, jnp.array(True)))
-    inliers = valid & (_residuals_sq(T, src, dst) < th * th)
-    num = jnp.sum(inliers).astype(jnp.int32)
-    is_valid = (any_ok & (num >= cfg.min_inliers) & jnp.all(jnp.isfinite(T))
-                & _spans_plane(src, inliers))
+        T = jax.lax.fori_loop(0, cfg.refine_iters, refine, T)
+    return T
+
+
+def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig,
+                   verify: Optional[Verifier] = None) -> PoseResult:
+    valid = valid & jnp.all(jnp.isfinite(src), -1) & jnp.all(jnp.isfinite(dst), -1)
+    src = jnp.where(valid[:, None], src, 0.0)
+    dst = jnp.where(valid[:, None], dst, 0.0)
+    if cfg.prefilter == "spectral":
+        sc = spectral_filter(src, dst, valid, sigma=cfg.spectral_sigma)
+        keep = valid & (sc >= cfg.spectral_keep)
+        valid_s = jnp.where(jnp.sum(keep) >= 3, keep, valid)
+    else:
+        valid_s = valid
+    n_valid = jnp.sum(valid).astype(jnp.int32)
+    nv = jnp.maximum(n_valid, 1).astype(jnp.float32)
+    th2 = cfg.inlier_threshold ** 2
+    Th, score = _msac_hypotheses(key, src, dst, valid, valid_s, cfg)
+
+    if verify is None:
+        best = jnp.argmax(score)
+        T = _irls(Th[best], src, dst, valid, weight, cfg)
+        from_matches = jnp.isfinite(score[best])
+        dense_ok = jnp.array(True)
+        strong = jnp.array(False)
+        inliers = valid & (_residuals_sq(T, src, dst) < th2)
+        num = jnp.sum(inliers).astype(jnp.int32)
+        conf = num / nv
+    else:
+        # every hypothesis is checked densely (as cheap as its MSAC score), so a wrong
+        # consensus of matches cannot crowd the right hypothesis out of the top k
+        k = min(cfg.top_k, cfg.num_hypotheses)
+        real = jnp.isfinite(score)
+        rank0, _, _ = verify.score(Th, jnp.where(real, score, 0.0) / nv)
+        top_s, top_i = jax.lax.top_k(jnp.where(real, rank0, -jnp.inf), k)
+        Tk = jax.vmap(lambda T: _irls(T, src, dst, valid, weight, cfg))(Th[top_i])
+        cand_ok = jnp.isfinite(top_s)             # a real (non-degenerate) hypothesis
+        if verify.hypotheses is not None:
+            G = verify.hypotheses.shape[0]
+            Tk = jnp.concatenate([Tk, verify.hypotheses.astype(jnp.float32)], 0)
+            cand_ok = jnp.concatenate([cand_ok, jnp.ones((G,), bool)])
+        Tr = verify.refine(Tk)                    # [K', 4, 4], K' a multiple of K
+        Tk, cand_ok = Tr, jnp.tile(cand_ok, Tr.shape[0] // Tk.shape[0])
+        inl_k = valid[None] & (_residuals_sq(Tk, src[None], dst[None]) < th2)   # [K, N]
+        num_k = jnp.sum(inl_k, -1)
+        frac_k = num_k / nv
+        rank, conf_k, acc_k = verify.score(Tk, frac_k)
+        # candidates that pass every acceptance test rank above all others
+        spans_k = jax.vmap(lambda i: span_ratio(src, i, valid))(inl_k) >= cfg.min_span
+        passes = acc_k & (((num_k >= cfg.min_inliers) & (num_k >= cfg.min_inlier_fraction
+                                                           * n_valid) & spans_k)
+                          | verify.strong(conf_k))
+        best = jnp.argmax(jnp.where(cand_ok & jnp.all(jnp.isfinite(Tk), (-2, -1)),
+                                    rank + 4.0 * passes, -jnp.inf))
+        T = Tk[best]
+        inliers = inl_k[best]
+        num = jnp.sum(inliers).astype(jnp.int32)
+        from_matches = cand_ok[best]
+        dense_ok = acc_k[best]
+        strong = verify.strong(conf_k[best]) & dense_ok
+        conf = conf_k[best]
+
+    finite = jnp.all(jnp.isfinite(T))
+    support = ((num >= cfg.min_inliers) & (num >= cfg.min_inlier_fraction * n_valid)
+               & from_matches)
+    spans = span_ratio(src, inliers, valid) >= cfg.min_span
+    matched_ok = support & spans
+    is_valid = finite & dense_ok & (matched_ok | strong)
+    # the first reason that applies, most fundamental first
+    status = jnp.where(support & ~spans & ~strong, st.DEGENERATE_INLIERS,
+                       st.REJECTED_BY_VERIFICATION)
+    status = jnp.where(~finite | ~(support | strong), st.NO_CONSENSUS, status)
+    status = jnp.where((n_valid < 3) & ~strong, st.TOO_FEW_MATCHES, status)
+    status = jnp.where(is_valid, st.OK, status).astype(jnp.int32)
     T = jnp.where(is_valid, T, jnp.eye(4, dtype=jnp.float32))
     inliers = inliers & is_valid
-    return PoseResult(T, inliers, jnp.where(is_valid, num, 0), is_valid)
+    conf = jnp.where(is_valid, jnp.clip(conf, 0.0, 1.0), 0.0).astype(jnp.float32)
+    return PoseResult(T, inliers, jnp.where(is_valid, num, 0), is_valid, status, conf)
 
 
 def ransac(key: jax.Array, src: jax.Array, dst: jax.Array, valid: jax.Array | None = None,
-           weight: jax.Array | None = None, cfg: RansacConfig = RansacConfig()) -> PoseResult:
+           weight: jax.Array | None = None, cfg: RansacConfig = RansacConfig(),
+           verify: Optional[Verifier] = None) -> PoseResult:
     """Robust ``src -> dst`` rigid transform from padded correspondences (jit-able).
 
     Args:
@@ -282,8 +401,16 @@ def ransac(key: jax.Array, src: jax.Array, dst: jax.Array, valid: jax.Array | No
       valid: ``[..., N]`` bool (default all True). Non-finite points are treated as invalid.
       weight: ``[..., N]`` non-negative confidence used in the refinement (default 1).
       cfg: :class:`RansacConfig` (static).
+      verify: optional :class:`Verifier` (unbatched inputs only; ``vmap`` the caller): all
+        hypotheses are ranked by ``verify.score``, the ``cfg.top_k`` best are refined on
+        their match inliers, joined by ``verify.hypotheses``, refined by ``verify.refine``
+        and ranked again; the winner must pass the dense check (status
+        ``rejected_by_verification`` otherwise).
     Returns:
-      :class:`PoseResult`. Deterministic for a given key.
+      :class:`PoseResult`. Deterministic for a given key. A pose is valid only with enough
+      inliers in count (``min_inliers``) and fraction (``min_inlier_fraction``), spanning
+      the object (``min_span``) and, with a verifier, passing its check (or, for a
+      candidate without match support, passing its ``strong`` test).
     """
     src = jnp.asarray(src, jnp.float32)
     dst = jnp.asarray(dst, jnp.float32)
@@ -295,7 +422,10 @@ def ransac(key: jax.Array, src: jax.Array, dst: jax.Array, valid: jax.Array | No
     weight = jnp.asarray(weight, jnp.float32)
     batch = src.shape[:-2]
     if not batch:
-        return _ransac_single(key, src, dst, valid, weight, cfg)
+        return _ransac_single(key, src, dst, valid, weight, cfg, verify)
+    if verify is not None:
+        raise ValueError(f"verify: got a verifier with batched src {src.shape}, expected "
+                         "unbatched [N, 3] inputs (vmap the caller)")
     nb = 1
     for b in batch:
         nb *= b

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 
 from singref6d_jax.geometry import crop_intrinsics
 
-__all__ = ["Crop", "mask_box", "crop_view", "uncrop_points"]
+__all__ = ["Crop", "mask_box", "crop_view", "uncrop_points", "sample_nearest"]
 
 
 class Crop(NamedTuple):
@@ -75,7 +75,10 @@ def _sample_bilinear(img, uu, vv):
     return jnp.stack(out, -1).reshape(uu.shape + (img.shape[-1],))
 
 
-def _sample_nearest(img, uu, vv):
+def sample_nearest(img, uu, vv):
+    """Nearest-pixel values of ``img`` ``[H, W, ...]`` at source coordinates ``uu``, ``vv``
+    (any equal shapes; pixel centres at integers); zero outside the image. Nearest (not
+    bilinear) so that values at silhouettes never mix object and background."""
     H, W = img.shape[:2]
     col = jnp.round(uu).astype(jnp.int32)
     row = jnp.round(vv).astype(jnp.int32)
@@ -97,8 +100,8 @@ def crop_view(rgb, mask, K, depth=None, *, out_hw=(256, 256), margin: float = 0.
     box, valid = mask_box(mask, margin)
     uu, vv = _grid(box, out_hw)
     rgb_c = _sample_bilinear(jnp.asarray(rgb, jnp.float32), uu, vv)
-    mask_c = _sample_nearest(mask, uu, vv)
-    depth_c = None if depth is None else _sample_nearest(jnp.asarray(depth, jnp.float32), uu, vv)
+    mask_c = sample_nearest(mask, uu, vv)
+    depth_c = None if depth is None else sample_nearest(jnp.asarray(depth, jnp.float32), uu, vv)
     K_c = crop_intrinsics(K, box, out_hw)
     return Crop(rgb_c, mask_c, depth_c, K_c, box, valid)
 

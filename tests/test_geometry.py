@@ -108,3 +108,114 @@ def test_jit_and_bad_intrinsics():
         g.check_intrinsics(np.eye(4))
     with pytest.raises(ValueError, match="non-finite"):
         g.check_intrinsics(np.full((3, 3), np.nan))
+
+
+# ------------------------------------------------------------- rigid inputs (issue #13)
+def _bad_K(kind):
+    k = K.astype(np.float64).copy()
+    if kind == "neg_fx":
+        k[0, 0] = -500.0
+    elif kind == "neg_fy":
+        k[1, 1] = -480.0
+    elif kind == "last_row":
+        k[2] = [0.0, 0.5, 1.0]
+    elif kind == "nan":
+        k[0, 2] = np.nan
+    elif kind == "inf":
+        k[1, 2] = np.inf
+    return k
+
+
+@pytest.mark.parametrize("kind, msg", [
+    ("neg_fx", r"K_query\[1\]: got fx = K\[0, 0\] = -500, expected a positive focal length"),
+    ("neg_fy", r"K_query\[1\]: got fy = K\[1, 1\] = -480, expected a positive focal length"),
+    ("last_row", r"K_query\[1\]: got last row \[0, 0\.5, 1\], expected \[0, 0, 1\]"),
+    ("nan", r"K_query\[1\]: got a non-finite entry \(K_query\[1\]\[0, 2\] = nan\), expected "
+            r"finite intrinsics"),
+    ("inf", r"K_query\[1\]: got a non-finite entry .*= inf"),
+])
+def test_check_intrinsics_rejects_non_pinhole(kind, msg):
+    bad = np.stack([K, _bad_K(kind), K])             # batch: the index of the bad one is named
+    with pytest.raises(ValueError, match=msg):
+        g.check_intrinsics(bad, "K_query")
+    with pytest.raises(ValueError, match=r"^K: got "):  # unbatched: no index
+        g.check_intrinsics(_bad_K(kind))
+
+
+def test_check_intrinsics_accepts_pinhole_and_returns_float32():
+    out = g.check_intrinsics(np.stack([K, K]).astype(np.float64), "K_ref")
+    assert out.dtype == np.float32 and out.shape == (2, 3, 3)
+    skew = K.copy()
+    skew[0, 1] = 0.5                                  # skew is allowed
+    g.check_intrinsics(skew)
+    Ki = np.round(K).astype(np.int64)                 # integer K is accepted as float32
+    np.testing.assert_array_equal(g.check_intrinsics(Ki), Ki.astype(np.float32))
+
+
+def _bad_T(kind):
+    T = _rand_T(3).astype(np.float64)
+    if kind == "scaled":
+        T[:3, :3] *= 2.0
+    elif kind == "reflection":
+        T[:3, :3] = T[:3, :3] @ np.diag([1.0, 1.0, -1.0])
+    elif kind == "bottom_row":
+        T[3] = [1.0, 1.0, 1.0, 1.0]
+    elif kind == "nan":
+        T[1, 3] = np.nan
+    elif kind == "sheared":
+        T[0, 1] += 1e-3
+    return T
+
+
+@pytest.mark.parametrize("kind, msg", [
+    ("scaled", r"T_ref\[2\]: got a rotation block that is not orthonormal \(max \|R\^T R - I\| "
+               r"= 3(\.0+\d*)?, det\(R\) = 8(\.0+\d*)?\), expected a rotation matrix"),
+    ("reflection", r"T_ref\[2\]: got a reflection \(det\(R\) = -1(\.0+\d*)?\), expected a "
+                   r"proper rotation with det\(R\) = \+1"),
+    ("bottom_row", r"T_ref\[2\]: got bottom row \[1, 1, 1, 1\], expected \[0, 0, 0, 1\]"),
+    ("nan", r"T_ref\[2\]: got a non-finite entry \(T_ref\[2\]\[1, 3\] = nan\)"),
+    ("sheared", r"T_ref\[2\]: got a rotation block that is not orthonormal \(max \|R\^T R - "
+                r"I\| = 0\.00"),
+])
+def test_check_rigid_pose_rejects_non_rigid(kind, msg):
+    bad = np.stack([_rand_T(0), _rand_T(1), _bad_T(kind)])
+    with pytest.raises(ValueError, match=msg):
+        g.check_rigid_pose(bad, "T_ref")
+    with pytest.raises(ValueError, match=r"^T: got "):
+        g.check_rigid_pose(_bad_T(kind))
+    # nested batch dims: the full index is named
+    with pytest.raises(ValueError, match=r"T_ref\[1, 0\]"):
+        g.check_rigid_pose(np.stack([bad[:2], np.stack([_bad_T(kind), bad[0]])]), "T_ref")
+
+
+def test_check_rigid_pose_shape_and_tolerance():
+    with pytest.raises(ValueError, match=r"T_ref: got shape \(3, 4\), expected \[\.\.\., 4, 4\]"):
+        g.check_rigid_pose(np.eye(4)[:3], "T_ref")
+    with pytest.raises(ValueError, match="tol"):
+        g.check_rigid_pose(np.eye(4), tol=0.0)
+    T = _bad_T("sheared")                             # deviation 1e-3: a looser tolerance passes
+    assert g.check_rigid_pose(T, tol=1e-2).dtype == np.float32
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(-1.0, 1.0, allow_nan=False), min_size=4, max_size=4),
+       st.lists(st.floats(-10.0, 10.0, allow_nan=False), min_size=3, max_size=3))
+def test_check_rigid_pose_accepts_float32_rotations(q, t):
+    # a rotation from a random quaternion, rounded to float32: no false alarm at tol 1e-4
+    q = np.asarray(q, np.float64)
+    if np.linalg.norm(q) < 1e-3:
+        q = np.array([0.0, 0.0, 0.0, 1.0])
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat(q / np.linalg.norm(q)).as_matrix()
+    T[:3, 3] = t
+    out = g.check_rigid_pose(T.astype(np.float32), "T_ref")
+    assert out.dtype == np.float32
+    np.testing.assert_allclose(out, T, atol=1e-5)
+    # ... while the same rotation scaled by 1 + 1e-3 or mirrored is rejected
+    S = T.copy()
+    S[:3, :3] *= 1.001
+    with pytest.raises(ValueError, match="not orthonormal"):
+        g.check_rigid_pose(S.astype(np.float32), "T_ref")
+    S[:3, :3] = -T[:3, :3]
+    with pytest.raises(ValueError, match="reflection"):
+        g.check_rigid_pose(S.astype(np.float32), "T_ref")

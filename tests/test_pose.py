@@ -162,3 +162,66 @@ def test_bad_input():
         pose.RansacConfig(inlier_threshold=0)
     with pytest.raises(ValueError, match="prefilter"):
         pose.RansacConfig(prefilter="pointdsc")
+
+
+# ----------------------------------------------------------------------------- acceptance
+
+from singref6d_jax import status as status_codes  # noqa: E402
+
+
+def test_mirrored_cloud_has_no_rigid_answer_and_is_rejected():
+    """dst = src mirrored: no rigid motion explains it; only a slab of points near the
+    mirror plane fits any pose, too small a fraction to be a consensus."""
+    rng = np.random.default_rng(3)
+    src = (rng.uniform(-0.1, 0.1, (200, 3)) + [0, 0, 0.6]).astype(np.float32)
+    dst = src * np.array([-1, 1, 1], np.float32)
+    res = pose.solve_pose(jax.random.PRNGKey(0), src, dst)
+    assert not bool(res.valid)
+    assert int(res.status) == status_codes.NO_CONSENSUS
+    np.testing.assert_array_equal(np.asarray(res.T), np.eye(4, dtype=np.float32))
+    assert float(res.confidence) == 0.0
+    # the old acceptance (count >= 3 and a plane span only) called this valid
+    old = pose.RansacConfig(min_inliers=3, min_inlier_fraction=0.0, min_span=0.0)
+    assert bool(pose.solve_pose(jax.random.PRNGKey(0), src, dst, cfg=old).valid)
+
+
+def test_status_codes_of_each_failure():
+    src, dst, R, t, inl = _problem(0, n=300, outlier_frac=0.3)
+    key = jax.random.PRNGKey(1)
+    ok = pose.solve_pose(key, src, dst)
+    assert bool(ok.valid) and int(ok.status) == status_codes.OK
+    assert 0.6 < float(ok.confidence) <= 1.0          # the inlier fraction (70 % inliers)
+    two = np.zeros(300, bool)
+    two[:2] = True
+    r = pose.solve_pose(key, src, dst, valid=two)
+    assert int(r.status) == status_codes.TOO_FEW_MATCHES and not bool(r.valid)
+    rng = np.random.default_rng(0)
+    noise = rng.uniform(-0.1, 0.1, (300, 3)).astype(np.float32)
+    r = pose.solve_pose(key, src, noise)
+    assert int(r.status) == status_codes.NO_CONSENSUS and not bool(r.valid)
+    # all inliers on a line (plus outliers): rotation about the line is unobservable
+    line = np.zeros((300, 3), np.float32)
+    line[:, 0] = np.linspace(-0.1, 0.1, 300)
+    line[:, 2] = 0.6
+    dst_l = line @ R.T.astype(np.float32) + t.astype(np.float32)
+    mixed = np.where((np.arange(300) < 200)[:, None], dst_l, noise)
+    r = pose.solve_pose(key, line + rng.normal(0, 1e-3, line.shape).astype(np.float32),
+                        mixed.astype(np.float32))
+    assert int(r.status) in (status_codes.DEGENERATE_INLIERS, status_codes.NO_CONSENSUS)
+    assert not bool(r.valid)
+    # a few inliers among many: enough in count but not in fraction
+    src2, dst2, *_ = _problem(4, n=400, outlier_frac=0.95)
+    r = pose.solve_pose(key, src2, dst2, cfg=pose.RansacConfig(num_hypotheses=4096,
+                                                                min_inlier_fraction=0.2))
+    assert int(r.status) == status_codes.NO_CONSENSUS and not bool(r.valid)
+
+
+def test_span_ratio_line_patch_and_object():
+    rng = np.random.default_rng(0)
+    obj = rng.uniform(-0.1, 0.1, (400, 3)).astype(np.float32)
+    allv = np.ones(400, bool)
+    assert float(pose.span_ratio(obj, allv, allv)) > 0.5
+    near = np.linalg.norm(obj, axis=1) < 0.02                   # a small patch
+    assert float(pose.span_ratio(obj, near, allv)) < 0.15
+    line = np.abs(obj[:, 1]) + np.abs(obj[:, 2]) < 0.01          # a thin rod along x
+    assert float(pose.span_ratio(obj, line, allv)) < 0.05

@@ -1,0 +1,294 @@
+"""Dense verification of pose hypotheses with the two views' depth and masks (plain ``jnp``).
+
+Beyond the paper: RANSAC ranks hypotheses by how many *matches* agree, and a few correct
+matches among many wrong ones (large viewpoint gaps) lose to a wrong consensus. With metric
+depth on both sides every hypothesis ``T_q2r`` can be checked against the images
+themselves: the query object's 3-D points (back-projected from the query crop depth inside
+its mask, a fixed-size subsample), moved into the reference camera by ``T_q2r`` and
+projected, must land
+
+* inside the reference mask (outside it is a silhouette violation),
+* at the reference depth within a tolerance (relative to the object's size): *consistent*,
+* and never in front of the visible surface (a free-space violation); points behind it
+  are occluded in that view and count neither way;
+
+and symmetrically the reference points under ``inv(T_q2r)`` in the query. The score of a
+direction is ``consistent - violation_weight * violating`` (fractions of its points); the
+pose's confidence is the mean over both directions, clipped to [0, 1].
+
+Hypotheses also come from the two point clouds alone (:func:`geometric_hypotheses`): a fixed
+near-uniform grid of rotations (super-Fibonacci spirals, Alexa 2022) with the centroids
+aligned, ranked by the same score, the best few refined by trimmed point-to-point ICP.
+They let a pair with too few correct matches still get a pose, which must then pass the
+stricter ``strong_score``.
+
+Everything is static-shaped and unbatched (``vmap`` for batches), jit-compiled with the
+rest of the pose stage. Used through :func:`make_verifier` by
+:func:`singref6d_jax.correspondence.pose_from_matches`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from singref6d_jax.geometry import backproject_points, project, se3, se3_inverse, transform_points
+from singref6d_jax.pose import Verifier, weighted_procrustes
+from singref6d_jax.roi import sample_nearest
+
+__all__ = ["VerifyConfig", "View", "object_points", "consistency", "rotation_grid",
+           "geometric_hypotheses", "icp", "make_verifier"]
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """Static settings of the dense check (hashable).
+
+    num_points: object points sampled (without replacement) inside each mask.
+    depth_tolerance: |z_projected - z_observed| below this fraction of the object size
+      (twice the largest distance of the sampled points from their centroid, the larger of
+      the two views) is consistent; ``min_tolerance`` (metres) is the floor.
+    violation_weight: weight of silhouette / free-space violations in the score.
+    min_score: a pose whose confidence is below this is rejected
+      (``rejected_by_verification``).
+    strong_score: a candidate without enough match support (e.g. a geometric hypothesis)
+      is accepted only with at least this confidence.
+    match_weight: the ranking adds this times the candidate's match inlier fraction.
+    photometric: with the views' gray images, each direction's score is multiplied by
+      ``max(ncc, 0) ** ncc_power``, the normalised cross-correlation of the intensities over
+      its consistent points (the images box-blurred over ``blur`` pixels first, which
+      tolerates a pixel or two of misalignment; NCC ignores gain and offset changes between
+      the views). Shape alone cannot tell a turned cylinder or box from the right pose; its
+      texture can. (Subtracting a wide blur to remove shading was tried: it separated turned
+      cylinders better in isolation but lowered AR on the viewpoint-gap preset.)
+    geometric: number of rotations in the grid of geometric hypotheses (0 = none).
+    geometric_keep: how many of them (best by score) are refined and become candidates.
+    geometric_icp_iters: ICP iterations refining each kept geometric hypothesis.
+    icp_iters: ICP iterations on every candidate (0 = none); the unrefined candidates stay
+      in the pool, so refinement can only add options.
+    """
+    num_points: int = 256
+    depth_tolerance: float = 0.03
+    min_tolerance: float = 0.002
+    violation_weight: float = 1.0
+    min_score: float = 0.1
+    strong_score: float = 0.3
+    match_weight: float = 0.25
+    photometric: bool = True
+    blur: int = 5
+    ncc_power: float = 2.0
+    geometric: int = 1024
+    geometric_keep: int = 32
+    geometric_icp_iters: int = 10
+    icp_iters: int = 0
+
+    def __post_init__(self):
+        if self.num_points < 8:
+            raise ValueError(f"num_points: got {self.num_points}, expected >= 8")
+        for name in ("depth_tolerance", "min_tolerance"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: got {getattr(self, name)}, expected > 0")
+        for name in ("min_score", "strong_score"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name}: got {getattr(self, name)}, expected a value in [0, 1]")
+        if self.geometric < 0 or self.icp_iters < 0:
+            raise ValueError(f"geometric / icp_iters: got {self.geometric} / {self.icp_iters}, "
+                             "expected >= 0")
+        if self.geometric and not 1 <= self.geometric_keep <= self.geometric:
+            raise ValueError(f"geometric_keep: got {self.geometric_keep}, expected 1.."
+                             f"{self.geometric}")
+
+
+class View(NamedTuple):
+    """One view of the object: depth ``[h, w]`` metres (0 invalid), mask ``[h, w]`` bool,
+    K ``[3, 3]`` (of this image: the crop's intrinsics for a crop), and optionally gray
+    ``[h, w]`` (any linear intensity scale) for the photometric part of the check."""
+    depth: jax.Array
+    mask: jax.Array
+    K: jax.Array
+    gray: Optional[jax.Array] = None
+
+
+def _texture(view: View, blur: int):
+    """The view's gray image box-blurred over ``blur`` x ``blur`` pixels (so a near-correct
+    pose, off by a pixel or two, still correlates)."""
+    g = jnp.asarray(view.gray, jnp.float32)
+    if blur <= 1:
+        return g
+    return jax.lax.reduce_window(g, 0.0, jax.lax.add, (blur, blur), (1, 1), "SAME") / (blur * blur)
+
+
+def object_points(key, view: View, num: int):
+    """``num`` random pixels inside the mask with valid depth, back-projected:
+    ``(points [num, 3], ok [num], uv [num, 2])`` (``ok`` False for padding when the mask has
+    fewer)."""
+    h, w = view.mask.shape
+    good = (view.mask & (view.depth > 0) & jnp.isfinite(view.depth)).ravel()
+    pri = jax.random.uniform(key, (h * w,)) + 2.0 * good
+    val, idx = jax.lax.top_k(pri, num)
+    ok = val >= 2.0
+    rows, cols = idx // w, idx % w
+    uv = jnp.stack([cols, rows], -1).astype(jnp.float32)
+    z = jnp.where(ok, view.depth.ravel()[idx], 0.0)
+    return backproject_points(uv, z, view.K), ok, uv
+
+
+def _size(p, ok):
+    n = jnp.maximum(jnp.sum(ok), 1)
+    mu = jnp.sum(jnp.where(ok[:, None], p, 0.0), 0) / n
+    return 2.0 * jnp.max(jnp.where(ok, jnp.linalg.norm(p - mu, axis=-1), 0.0))
+
+
+def _ncc(a, b, w):
+    """Normalised cross-correlation of ``a`` and ``b`` (``[K, M]``) over the points ``w``
+    (``[K, M]`` bool), per row; 0 with fewer than 8 points or no contrast."""
+    wf = w.astype(jnp.float32)
+    n = jnp.sum(wf, -1, keepdims=True)
+    ns = jnp.maximum(n, 1.0)
+    ma = jnp.sum(a * wf, -1, keepdims=True) / ns
+    mb = jnp.sum(b * wf, -1, keepdims=True) / ns
+    da, db = (a - ma) * wf, (b - mb) * wf
+    va, vb = jnp.sum(da * da, -1), jnp.sum(db * db, -1)
+    c = jnp.sum(da * db, -1) / jnp.sqrt(jnp.maximum(va * vb, 1e-12))
+    return jnp.where((n[:, 0] >= 8) & (va > 1e-8) & (vb > 1e-8), c, 0.0)
+
+
+def consistency(T_a2b, pts_a, ok_a, view_b: View, tol, gray_a=None, gray_b=None):
+    """Check points ``pts_a`` (``[M, 3]``, frame a) moved by ``T_a2b`` (``[K, 4, 4]``) and
+    projected into ``view_b``.
+
+    Returns ``(consistent [K], violating [K], ncc [K])``: the fractions of the points at the
+    observed depth within ``tol`` and of those outside the mask or in front of the visible
+    surface, and (given the points' intensities ``gray_a`` ``[M]`` and the image ``gray_b``
+    ``[h, w]``) the normalised cross-correlation of the intensities over the consistent
+    points (1 without gray images)."""
+    p = transform_points(T_a2b, pts_a[None])                                # [K, M, 3]
+    uv, z = project(p, view_b.K)
+    m = sample_nearest(view_b.mask, uv[..., 0], uv[..., 1])
+    d = sample_nearest(view_b.depth, uv[..., 0], uv[..., 1])
+    front = z > 1e-6
+    has_d = d > 0
+    ok = ok_a[None]
+    good = ok & front & m & has_d & (jnp.abs(z - d) < tol)
+    bad = ok & (~front | ~m | (has_d & (z < d - tol)))
+    n = jnp.maximum(jnp.sum(ok_a), 1).astype(jnp.float32)
+    if gray_a is None:
+        ncc = jnp.ones(good.shape[:1], jnp.float32)
+    else:
+        g = sample_nearest(gray_b, uv[..., 0], uv[..., 1])
+        ncc = _ncc(jnp.broadcast_to(gray_a[None], g.shape), g, good)
+    return jnp.sum(good, -1) / n, jnp.sum(bad, -1) / n, ncc
+
+
+@lru_cache(maxsize=None)
+def rotation_grid(n: int) -> np.ndarray:
+    """``[n, 3, 3]`` float32 rotations spread near-uniformly over SO(3): super-Fibonacci
+    spiral quaternions (M. Alexa, "Super-Fibonacci Spirals", CVPR 2022)."""
+    phi, psi = np.sqrt(2.0), 1.533751168755204288118041
+    s = np.arange(n, dtype=np.float64) + 0.5
+    r, R = np.sqrt(s / n), np.sqrt(1.0 - s / n)
+    a, b = 2 * np.pi * s / phi, 2 * np.pi * s / psi
+    x, y, z, w = r * np.sin(a), r * np.cos(a), R * np.sin(b), R * np.cos(b)
+    rot = np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)
+    return rot.reshape(n, 3, 3).astype(np.float32)
+
+
+def icp(T, src, ok_s, dst, ok_d, *, iters: int, max_dist):
+    """Trimmed point-to-point ICP of ``src`` onto ``dst`` (``[M, 3]`` each) from each of
+    ``T`` ``[K, 4, 4]``; pairs farther than ``max_dist`` are dropped. Returns ``[K, 4, 4]``."""
+    def step(_, T):
+        p = transform_points(T, src[None])                                  # [K, M, 3]
+        d2 = (jnp.sum(p * p, -1)[..., None] + jnp.sum(dst * dst, -1)[None, None]
+              - 2.0 * jnp.einsum("kmi,ni->kmn", p, dst, precision="highest"))
+        d2 = jnp.where(ok_d[None, None], d2, jnp.inf)
+        nn = jnp.argmin(d2, -1)                                             # [K, M]
+        dmin = jnp.take_along_axis(d2, nn[..., None], -1)[..., 0]
+        wgt = (ok_s[None] & (dmin < max_dist * max_dist)).astype(jnp.float32)
+        Tn, okn = weighted_procrustes(jnp.broadcast_to(src, p.shape), dst[nn], wgt)
+        return jnp.where((okn & (jnp.sum(wgt, -1) >= 3))[:, None, None], Tn, T)
+
+    return jax.lax.fori_loop(0, iters, step, T)
+
+
+class _Side(NamedTuple):
+    """One view prepared for checking: its sampled object points (camera frame), their
+    validity and normalised intensity, and the view with its normalised gray image."""
+    pts: jax.Array
+    ok: jax.Array
+    gray_pts: Optional[jax.Array]
+    view: View
+    gray: Optional[jax.Array]
+
+
+def _side(key, view: View, cfg: VerifyConfig) -> _Side:
+    pts, ok, uv = object_points(key, view, cfg.num_points)
+    if view.gray is None or not cfg.photometric:
+        return _Side(pts, ok, None, view, None)
+    g = _texture(view, cfg.blur)
+    return _Side(pts, ok, sample_nearest(g, uv[:, 0], uv[:, 1]), view, g)
+
+
+def _score(T_q2r, q: _Side, r: _Side, tol, cfg: VerifyConfig, photometric: bool = True):
+    """Symmetric dense score ``[K]`` of query->reference poses ``[K, 4, 4]``: per direction
+    ``(consistent - violation_weight * violating) * max(ncc, 0) ** ncc_power``, averaged (without the
+    NCC factor for ``photometric=False``)."""
+    gq, gr = (q.gray_pts, r.gray_pts) if photometric else (None, None)
+    g1, b1, c1 = consistency(T_q2r, q.pts, q.ok, r.view, tol, gq, r.gray)
+    g2, b2, c2 = consistency(se3_inverse(T_q2r), r.pts, r.ok, q.view, tol, gr, q.gray)
+    w, e = cfg.violation_weight, cfg.ncc_power
+    return 0.5 * ((g1 - w * b1) * jnp.maximum(c1, 0.0) ** e
+                  + (g2 - w * b2) * jnp.maximum(c2, 0.0) ** e)
+
+
+def geometric_hypotheses(q: _Side, r: _Side, tol, cfg: VerifyConfig):
+    """``[geometric_keep, 4, 4]`` query->reference poses from the two views alone: every
+    rotation of the grid with the point clouds' centroids aligned, each polished by a few
+    coarse ICP steps on a subsample (the partial views' centroids differ), ranked by the
+    shape part of the dense score with a loose tolerance; the best ``geometric_keep`` are
+    refined by ICP on all points and returned."""
+    R = jnp.asarray(rotation_grid(cfg.geometric))
+    nq = jnp.maximum(jnp.sum(q.ok), 1)
+    nr = jnp.maximum(jnp.sum(r.ok), 1)
+    cq = jnp.sum(jnp.where(q.ok[:, None], q.pts, 0.0), 0) / nq
+    cr = jnp.sum(jnp.where(r.ok[:, None], r.pts, 0.0), 0) / nr
+    T = se3(R, cr[None] - jnp.einsum("gij,j->gi", R, cq))
+    # the sampled points are in random order, so the first ones are a random subsample
+    n = min(64, cfg.num_points)
+    T = icp(T, q.pts[:n], q.ok[:n], r.pts[:n], r.ok[:n], iters=3, max_dist=10.0 * tol)
+    # shape only: the texture cannot agree before ICP has aligned the surfaces; the final
+    # ranking (with the photometric term) happens after the candidates' refinement
+    score = _score(T, q, r, 3.0 * tol, cfg, photometric=False)
+    _, idx = jax.lax.top_k(score, cfg.geometric_keep)
+    T = T[idx]
+    return icp(T, q.pts, q.ok, r.pts, r.ok, iters=cfg.geometric_icp_iters, max_dist=3.0 * tol)
+
+
+def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig) -> Verifier:
+    """A :class:`~singref6d_jax.pose.Verifier` of query->reference poses for one pair."""
+    kq, kr = jax.random.split(key)
+    q, r = _side(kq, view_q, cfg), _side(kr, view_r, cfg)
+    size = jnp.maximum(_size(q.pts, q.ok), _size(r.pts, r.ok))
+    tol = jnp.maximum(cfg.depth_tolerance * size, cfg.min_tolerance)
+    enough = (jnp.sum(q.ok) >= 8) & (jnp.sum(r.ok) >= 8)
+
+    def score(T, inlier_fraction):
+        c = jnp.where(enough, jnp.clip(_score(T, q, r, tol, cfg), 0.0, 1.0), 0.0)
+        return c + cfg.match_weight * inlier_fraction, c, c >= cfg.min_score
+
+    def refine(T):
+        if cfg.icp_iters == 0:
+            return T
+        Ti = icp(T, q.pts, q.ok, r.pts, r.ok, iters=cfg.icp_iters, max_dist=3.0 * tol)
+        return jnp.concatenate([T, Ti], 0)
+
+    hyp = geometric_hypotheses(q, r, tol, cfg) if cfg.geometric else None
+    return Verifier(score=score, refine=refine, hypotheses=hyp,
+                    strong=lambda c: c >= cfg.strong_score)

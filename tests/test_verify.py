@@ -1,0 +1,185 @@
+"""Dense verification of pose hypotheses (singref6d_jax.verify) and the verified RANSAC."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from singref6d_jax import pose, status
+from singref6d_jax.data.synthetic import make_pair
+from singref6d_jax.geometry import rotation_error, transform_points
+from singref6d_jax.verify import (VerifyConfig, View, consistency, make_verifier, object_points,
+                                  rotation_grid)
+
+HW = (120, 160)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    return make_pair("mug", axis="x", angle_deg=40, hw=HW, distance=0.3, seed=2)
+
+
+def _gray(rgb):
+    return jnp.asarray(rgb, jnp.float32).mean(-1) / 255.0
+
+
+def _views(p):
+    return (View(jnp.asarray(p.query.depth), jnp.asarray(p.query.mask), jnp.asarray(p.query.K),
+                 _gray(p.query.rgb)),
+            View(jnp.asarray(p.ref.depth), jnp.asarray(p.ref.mask), jnp.asarray(p.ref.K),
+                 _gray(p.ref.rgb)))
+
+
+def _wrong_hypotheses(p):
+    """True T_q2r, the object turned 180° about its own (query-camera) vertical axis, and the
+    true rotation with the translation mirrored (negated)."""
+    T = np.asarray(p.T_q2r, np.float64)
+    c = p.query.T_m2c[:3, 3].astype(np.float64)              # object centre, query camera
+    flip = np.eye(4)
+    flip[:3, :3] = Rotation.from_euler("y", 180, degrees=True).as_matrix()
+    flip[:3, 3] = c - flip[:3, :3] @ c                        # rotate about the centre
+    T_flip = T @ flip
+    T_mir = T.copy()
+    T_mir[:3, 3] = -T_mir[:3, 3]
+    assert np.linalg.norm(T[:3, 3]) > 0.05            # the mirror moves the object visibly
+    return np.stack([T, T_flip, T_mir]).astype(np.float32)
+
+
+def test_verification_ranks_the_true_pose_first(pair):
+    vq, vr = _views(pair)
+    cfg = VerifyConfig()
+    ver = make_verifier(jax.random.PRNGKey(0), vq, vr, cfg)
+    Ts = jnp.asarray(_wrong_hypotheses(pair))
+    rank, conf, accept = ver.score(Ts, jnp.zeros(3))
+    rank, conf, accept = map(np.asarray, (rank, conf, accept))
+    assert np.argmax(rank) == 0 and conf[0] > conf[1:].max() + 0.2
+    assert accept[0] and not accept[1:].any()
+    assert np.all(np.isfinite(conf)) and np.all((0 <= conf) & (conf <= 1))
+
+
+def test_consistency_counts_free_space_and_silhouette_violations(pair):
+    vq, vr = _views(pair)
+    pts, ok, _ = object_points(jax.random.PRNGKey(0), vq, 128)
+    assert int(ok.sum()) == 128
+    T = jnp.asarray(pair.T_q2r)[None]
+    good, bad, _ = consistency(T, pts, ok, vr, 0.005)
+    # moved 5 cm towards the reference camera: in front of the visible surface everywhere
+    Tn = np.array(pair.T_q2r, np.float32)
+    Tn[2, 3] -= 0.05
+    g2, b2, _ = consistency(jnp.asarray(Tn)[None], pts, ok, vr, 0.005)
+    # moved sideways by 30 cm: outside the reference mask
+    Ts = np.array(pair.T_q2r, np.float32)
+    Ts[0, 3] += 0.3
+    g3, b3, _ = consistency(jnp.asarray(Ts)[None], pts, ok, vr, 0.005)
+    assert float(good[0]) > 0.3 and float(bad[0]) < 0.05
+    assert float(g2[0]) < 0.05 and float(b2[0]) > 0.5
+    assert float(g3[0]) == 0.0 and float(b3[0]) == 1.0
+
+
+def test_object_points_pad_small_masks():
+    depth = jnp.ones((16, 16))
+    mask = jnp.zeros((16, 16), bool).at[3:5, 3:5].set(True)
+    pts, ok, uv = object_points(jax.random.PRNGKey(0), View(depth, mask, jnp.eye(3)), 10)
+    np.testing.assert_array_equal(np.sort(np.asarray(uv[np.asarray(ok)]), 0)[[0, -1]],
+                                  [[3, 3], [4, 4]])
+    assert int(ok.sum()) == 4 and np.all(np.isfinite(np.asarray(pts)))
+
+
+def test_rotation_grid_is_orthonormal_and_covers_so3():
+    R = rotation_grid(512).astype(np.float64)
+    np.testing.assert_allclose(np.einsum("nji,njk->nik", R, R), np.broadcast_to(np.eye(3), R.shape),
+                               atol=1e-5)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-5)
+    # every random rotation has a grid rotation within ~25° (512 points on SO(3))
+    Q = Rotation.random(200, random_state=0).as_matrix()
+    d = np.rad2deg(np.asarray(rotation_error(jnp.asarray(Q[:, None], jnp.float32),
+                                             jnp.asarray(R[None], jnp.float32))))
+    assert d.min(1).max() < 30.0
+
+
+def _correspondences(p, n_true, n_wrong, seed=0):
+    """Query/ref 3-D correspondences: ``n_true`` consistent with the true pose and a larger
+    consistent set with the 180°-flipped pose (a wrong consensus, as repeated texture gives)."""
+    rng = np.random.default_rng(seed)
+    vq, _ = _views(p)
+    pts, ok, _ = object_points(jax.random.PRNGKey(seed), vq, n_true + n_wrong)
+    pts = np.asarray(pts)[np.asarray(ok)]
+    T_true, T_flip, _ = _wrong_hypotheses(p)
+    dst = np.concatenate([np.asarray(transform_points(T_true, pts[:n_true])),
+                          np.asarray(transform_points(T_flip, pts[n_true:]))])
+    dst = dst + rng.normal(0, 5e-4, dst.shape)
+    return pts.astype(np.float32), dst.astype(np.float32)
+
+
+def test_verified_ransac_beats_a_wrong_consensus(pair):
+    src, dst = _correspondences(pair, 12, 40)
+    cfg = pose.RansacConfig(min_inliers=3, min_inlier_fraction=0.0, top_k=16)
+    key = jax.random.PRNGKey(0)
+    plain = pose.ransac(key, src, dst, cfg=cfg)
+    vq, vr = _views(pair)
+    ver = make_verifier(jax.random.PRNGKey(1), vq, vr, VerifyConfig())
+    checked = jax.jit(lambda k, s, d: pose.ransac(k, s, d, cfg=cfg, verify=ver))(key, src, dst)
+    gt = jnp.asarray(pair.T_q2r)
+    assert float(jnp.rad2deg(rotation_error(plain.T, gt))) > 90      # matches alone: wrong
+    assert bool(checked.valid) and int(checked.status) == status.OK
+    assert float(jnp.rad2deg(rotation_error(checked.T, gt))) < 2.0
+    assert 0.2 < float(checked.confidence) <= 1.0
+
+
+def test_verification_rejects_when_no_hypothesis_fits(pair):
+    """Only the flipped consensus: the verifier must reject it, with its own status."""
+    src, dst = _correspondences(pair, 0, 60)
+    cfg = pose.RansacConfig(min_inliers=3, min_inlier_fraction=0.0)
+    vq, vr = _views(pair)
+    ver = make_verifier(jax.random.PRNGKey(1), vq, vr, VerifyConfig())
+    res = pose.ransac(jax.random.PRNGKey(0), src, dst, cfg=cfg, verify=ver)
+    assert not bool(res.valid) and int(res.status) == status.REJECTED_BY_VERIFICATION
+    np.testing.assert_array_equal(np.asarray(res.T), np.eye(4, dtype=np.float32))
+    assert float(res.confidence) == 0.0
+
+
+def test_geometric_hypotheses_and_icp_recover_a_pose_without_matches(pair):
+    """No correspondences at all: the rotation grid + ICP, ranked densely, still find the
+    pose; without match support it is accepted only above ``strong_score``."""
+    vq, vr = _views(pair)
+    cfg = VerifyConfig(geometric=1024, geometric_keep=32, geometric_icp_iters=10)
+    ver = make_verifier(jax.random.PRNGKey(1), vq, vr, cfg)
+    assert ver.hypotheses.shape == (32, 4, 4)
+    gt = jnp.asarray(pair.T_q2r)
+    err = np.rad2deg(np.asarray(rotation_error(ver.hypotheses, gt)))
+    _, conf, _ = map(np.asarray, ver.score(ver.hypotheses, jnp.zeros(32)))
+    assert err[np.argmax(conf)] < 10.0                  # the best-scored one is the pose
+    assert conf[err > 30].max() < 0.5 * conf.max()
+    src = np.zeros((16, 3), np.float32)
+    res = pose.ransac(jax.random.PRNGKey(0), src, src, jnp.zeros(16, bool), verify=ver)
+    assert np.all(np.isfinite(np.asarray(res.T)))
+    if conf.max() >= cfg.strong_score:
+        assert bool(res.valid) and float(rotation_error(res.T, gt)) < np.deg2rad(10.0)
+    else:                                               # too weak to stand without matches
+        assert not bool(res.valid) and int(res.status) == status.TOO_FEW_MATCHES
+    strong = VerifyConfig(geometric=1024, geometric_keep=32, min_score=0.5 * conf.max(),
+                          strong_score=0.9 * conf.max())
+    res = pose.ransac(jax.random.PRNGKey(0), src, src, jnp.zeros(16, bool),
+                      verify=make_verifier(jax.random.PRNGKey(1), vq, vr, strong))
+    assert bool(res.valid) and int(res.status) == status.OK
+    assert float(jnp.rad2deg(rotation_error(res.T, gt))) < 10.0
+
+
+def test_verified_ransac_one_trace_and_never_nan(pair):
+    vq, vr = _views(pair)
+    cfg = VerifyConfig(geometric=64, geometric_keep=4, icp_iters=2)
+
+    def f(k, s, d, v, dq):
+        ver = make_verifier(k, View(dq, vq.mask, vq.K, vq.gray), vr, cfg)
+        return pose.ransac(k, s, d, v, cfg=pose.RansacConfig(top_k=4), verify=ver)
+
+    fj = jax.jit(f)
+    src, dst = _correspondences(pair, 20, 10)
+    n0 = fj._cache_size()
+    a = fj(jax.random.PRNGKey(0), src, dst, jnp.ones(30, bool), vq.depth)
+    nan_d = jnp.full_like(vq.depth, jnp.nan)
+    b = fj(jax.random.PRNGKey(1), src * np.nan, dst, jnp.ones(30, bool), nan_d)
+    assert fj._cache_size() == n0 + 1
+    for r in (a, b):
+        assert np.all(np.isfinite(np.asarray(r.T))) and np.isfinite(float(r.confidence))
+    assert not bool(b.valid)

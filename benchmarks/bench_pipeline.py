@@ -3,10 +3,18 @@
 Same random weights for both (the official Depth-Anything-V2 ViT-S and kornia's LoFTR,
 seeded, converted through our converters), the same synthetic pairs and 256x256 crops:
 
-* ours: ``infer`` (crop -> learned depth -> depth-aware LoFTR -> RANSAC), one jit, warm,
+* ours: ``infer`` (full-frame learned depth -> crop -> depth-aware LoFTR -> RANSAC), warm,
   for B = 1 and B = 8, with a per-stage breakdown (each stage jitted on its own);
-* reference: official DAv2 (PyTorch eager) on both crops + kornia LoFTR (RGB: kornia has no
-  depth-aware mode) + Open3D correspondence RANSAC, run on the crops ours produced;
+* reference: the composed PyTorch reference of the same learned path
+  (``singref6d_jax.convert.references.composed_reference``, float32, eager): official DAv2
+  metric depth of both FULL frames (official preprocessing, one forward per side), the ROI
+  crops (NumPy / torch), SingRef6D's depth-aware fusion on kornia's backbone (image and
+  depth passes at both levels), kornia's LoFTR matching stages with the object masks and the
+  back-projection -- the computation ``tests/test_pipeline_parity.py`` proves ours equal
+  to -- then Open3D's correspondence RANSAC for the pose (the reference has no RANSAC of
+  its own);
+* pose: match-only RANSAC in both (``verify=None``: the dense verification, beyond the
+  paper, has no counterpart in the reference; ``bench_verify.py`` times it);
 * coarse threshold 0 in both matchers (with random weights the default 0.2 would leave
   kornia without matches, skipping its fine stage and RANSAC);
 * reference cache: 8 queries against ONE reference, with and without
@@ -100,8 +108,11 @@ def main(argv=None):
     lparams = convert_loftr({k: v.numpy() for k, v in kor.state_dict().items()}, lcfg)
     params = {"depth": jax.tree_util.tree_map(jax.numpy.asarray, dparams), "scaler": scaler,
               "matcher": jax.tree_util.tree_map(jax.numpy.asarray, lparams)}
+    # match-only RANSAC on both sides (equal work); `benchmarks/bench_verify.py` measures
+    # what the dense verification adds per pair
     cfg = PipelineConfig(depth="learned", matcher="loftr", depth_model=mcfg, loftr=lcfg,
-                         ransac=RansacConfig(num_hypotheses=1024, inlier_threshold=0.01))
+                         ransac=RansacConfig(num_hypotheses=1024, inlier_threshold=0.01),
+                         verify=None)
     print(f"jax {jax.__version__} ({jax.devices()[0].platform}), torch {torch.__version__}, "
           f"threads {torch.get_num_threads()}; ViT-S DAv2 + LoFTR (random weights), crops 256")
 
@@ -145,7 +156,8 @@ def main(argv=None):
                 f"match {r['match_s']:.2f} s; {r['matches_per_pair']:.0f} matches/pair)")
         if "ref_s" in r:
             line += (f"; reference {r['ref_s']:.2f} s ({r['B'] / r['ref_s']:.3f} pairs/s; "
-                     f"depth {r['ref_depth_s']:.2f}, loftr {r['ref_loftr_s']:.2f}, "
+                     f"depth {r['ref_depth_s']:.2f}, crop {r['ref_crop_s']:.2f}, "
+                     f"depth-aware loftr {r['ref_loftr_s']:.2f}, "
                      f"ransac {r['ref_ransac_s']:.3f}; {r['ref_matches_per_pair']:.0f} matches/pair); "
                      f"ratio ref/ours "
                      f"{r['ref_s'] / r['ours_s']:.2f}x, ref/ours-with-cache "
@@ -155,65 +167,46 @@ def main(argv=None):
 
 
 def _reference(ref_dav2, kor, params, batch, cfg, repeats):
-    """The composed PyTorch reference on the crops our pipeline produced."""
-    import cv2
+    """The composed PyTorch reference (:func:`composed_reference`, float32) on the same
+    batch, plus Open3D correspondence RANSAC on its 3-D correspondences."""
     import open3d as o3d
-    import torch
 
-    from singref6d_jax import pipeline as pl
+    from singref6d_jax.convert.references import composed_reference
 
-    crop = lambda s: pl._encode_jit(None, batch[f"{s}_rgb"], batch[f"{s}_mask"],
-                                    batch["K_query" if s == "query" else "K_ref"],
-                                    np.ones(batch[f"{s}_mask"].shape, np.float32),
-                                    cfg.replace(matcher="sift", depth="oracle"))
-    cq, cr = crop("query"), crop("ref")
-    rgb_q = np.asarray(cq["rgb"]).clip(0, 255).astype(np.uint8)
-    rgb_r = np.asarray(cr["rgb"]).clip(0, 255).astype(np.uint8)
-    B = rgb_q.shape[0]
-    mean, std = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
-
-    def depth(imgs):
-        x = np.stack([(cv2.resize(im, (518, 518), interpolation=cv2.INTER_CUBIC) / 255.0 - mean) / std
-                      for im in imgs]).astype(np.float32)
-        d = ref_dav2(torch.from_numpy(x).permute(0, 3, 1, 2))
-        return torch.nn.functional.interpolate(d[:, None], (256, 256), mode="bilinear",
-                                               align_corners=True)[:, 0].numpy()
+    lc = cfg.loftr
+    reg = o3d.pipelines.registration
 
     def run():
+        t = {}
         t0 = time.perf_counter()
-        dq, dr = depth(rgb_q), depth(rgb_r)
+        res = composed_reference(ref_dav2, kor, batch, crop_size=cfg.crop_size,
+                                 crop_margin=cfg.crop_margin,
+                                 input_size=cfg.depth_model.depth.input_size,
+                                 depth_weight=lc.depth_weight,
+                                 depth_percentile=lc.depth_percentile, timings=t)
         t1 = time.perf_counter()
-        g = lambda im: torch.from_numpy(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY)[None].astype(np.float32) / 255)
-        out = kor({"image0": torch.stack([g(i) for i in rgb_q]), "image1": torch.stack([g(i) for i in rgb_r])})
-        t2 = time.perf_counter()
-        k0, k1, bid = out["keypoints0"].numpy(), out["keypoints1"].numpy(), out["batch_indexes"].numpy()
-        Kq, Kr = np.asarray(cq["K"]), np.asarray(cr["K"])
-        for b in range(B):
-            sel = bid == b
-            if sel.sum() < 3:
+        for r in res:
+            ok = r["point_valid"]
+            if ok.sum() < 3:
                 continue
-            pts = []
-            for kp, d, K in ((k0[sel], dq[b], Kq[b]), (k1[sel], dr[b], Kr[b])):
-                u = np.clip(np.round(kp).astype(int), 0, 255)
-                z = d[u[:, 1], u[:, 0]]
-                pts.append(np.stack([(kp[:, 0] - K[0, 2]) / K[0, 0] * z,
-                                     (kp[:, 1] - K[1, 2]) / K[1, 1] * z, z], -1))
             ps, pd = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
-            ps.points = o3d.utility.Vector3dVector(pts[0].astype(np.float64))
-            pd.points = o3d.utility.Vector3dVector(pts[1].astype(np.float64))
-            idx = np.arange(len(pts[0]), dtype=np.int32)
-            o3d.pipelines.registration.registration_ransac_based_on_correspondence(
-                ps, pd, o3d.utility.Vector2iVector(np.stack([idx, idx], 1)), 0.01,
-                o3d.pipelines.registration.TransformationEstimationPointToPoint(False), 3, [],
-                o3d.pipelines.registration.RANSACConvergenceCriteria(100000, 0.999))
-        t3 = time.perf_counter()
-        return t3 - t0, t1 - t0, t2 - t1, t3 - t2, len(k0) / B
+            ps.points = o3d.utility.Vector3dVector(r["points_query"][ok])
+            pd.points = o3d.utility.Vector3dVector(r["points_ref"][ok])
+            idx = np.arange(int(ok.sum()), dtype=np.int32)
+            reg.registration_ransac_based_on_correspondence(
+                ps, pd, o3d.utility.Vector2iVector(np.stack([idx, idx], 1)),
+                cfg.ransac.inlier_threshold, reg.TransformationEstimationPointToPoint(False), 3,
+                [], reg.RANSACConvergenceCriteria(100000, 0.999))
+        t2 = time.perf_counter()
+        n = float(np.mean([len(r["i_ids"]) for r in res]))
+        return (t2 - t0, t["depth"], t["crop"], t["features"] + t["match"] + t["backproject"],
+                t2 - t1, n)
 
     run()
     ts = [run() for _ in range(repeats)]
     med = lambda i: statistics.median(t[i] for t in ts)
-    return {"ref_s": med(0), "ref_depth_s": med(1), "ref_loftr_s": med(2), "ref_ransac_s": med(3),
-            "ref_matches_per_pair": med(4)}
+    return {"ref_s": med(0), "ref_depth_s": med(1), "ref_crop_s": med(2), "ref_loftr_s": med(3),
+            "ref_ransac_s": med(4), "ref_matches_per_pair": med(5)}
 
 
 if __name__ == "__main__":

@@ -1,26 +1,30 @@
 """``infer(params, batch)``: the whole SingRef6D pipeline, batched and jit-compiled.
 
-Steps for each (query, reference) pair of a batch:
+Steps for each (query, reference) pair of a batch, in the paper's order (§3, Fig. 2):
 
-1. ROI crops around the object masks, resized to ``crop_size`` x ``crop_size`` with the
-   intrinsics adjusted (:mod:`singref6d_jax.roi`);
-2. metric depth of both crops — the learned SingRef6D depth model (frozen Depth-Anything-V2
-   + token scalers + dynamic scale layer), optionally refined by a raw-depth prior, or the
+1. metric depth of both FULL frames — the learned SingRef6D depth model (frozen
+   Depth-Anything-V2 + token scalers + dynamic scale layer, with the official
+   preprocessing the trainer uses), optionally refined by a raw-depth prior, or the
    ``query_depth`` / ``ref_depth`` given in the batch ("oracle", the paper's GT-depth rows);
+2. one ROI crop of RGB, mask, depth and intrinsics together around the object mask,
+   resized to ``crop_size`` x ``crop_size`` (:mod:`singref6d_jax.roi`);
 3. matching inside the crop masks — depth-aware LoFTR, or the SIFT baseline;
 4. back-projection of the matches with the crop depth and crop intrinsics;
-5. RANSAC (weighted Procrustes) -> ``T_q2r``; ``T_query = inv(T_q2r) @ T_ref``.
+5. RANSAC (weighted Procrustes) -> ``T_q2r``, each hypothesis checked densely against both
+   crops' depth, masks and intensities (:mod:`singref6d_jax.verify`, beyond the paper;
+   ``verify=None`` for match-only RANSAC); ``T_query = inv(T_q2r) @ T_ref``. Every pair
+   gets a ``status`` (:mod:`singref6d_jax.status`) and a ``confidence``.
 
 With ``matcher="loftr"`` the path runs as two compiled programs with no host round-trip
-between them (arrays stay on the device): the reference encoding (crop -> depth -> 3-D
-points -> LoFTR features; :func:`encode_reference`) and the query program (crop -> depth
--> features -> matching -> RANSAC -> pose), batched over pairs. Keeping the reference
-encoding a program of its own is what makes a cached reference give bit-identical results.
-SIFT runs on the host (OpenCV) between the jitted crop / depth stages and a jitted pose
-stage.
+between them (arrays stay on the device): the reference encoding (depth -> crop -> LoFTR
+features; :func:`encode_reference`) and the query program (depth -> crop -> features ->
+matching -> RANSAC -> pose), batched over pairs. Keeping the reference encoding a program of
+its own is what makes a cached reference give bit-identical results. SIFT runs on the host
+(OpenCV) between the jitted depth / crop stage and a jitted pose stage.
 
 A reference can be encoded once (:func:`encode_reference`) and reused for many queries:
-its crop, depth, 3-D points and (for LoFTR) backbone features are cached.
+its crop, crop depth and (for LoFTR) backbone features are cached, so it is
+depth-estimated once.
 """
 
 from __future__ import annotations
@@ -35,17 +39,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from singref6d_jax.correspondence import pose_from_matches
-from singref6d_jax.geometry import backproject_depth, check_intrinsics
+from singref6d_jax.geometry import check_intrinsics, check_rigid_pose
 from singref6d_jax.matching.padded import Matches
 from singref6d_jax.matching.sift import SiftConfig, sift_match
+from singref6d_jax import status as st
 from singref6d_jax.pose import RansacConfig
+from singref6d_jax.verify import VerifyConfig
 from singref6d_jax.roi import crop_view, uncrop_points
 
-__all__ = ["PipelineConfig", "infer", "encode_reference", "validate_batch", "TRACE_COUNT"]
+__all__ = ["PipelineConfig", "infer", "encode_reference", "validate_batch"]
 
 DEPTH_SOURCES = ("learned", "oracle")
 MATCHERS = ("loftr", "sift")
-TRACE_COUNT = {"core": 0, "pose": 0, "crop": 0}
 
 
 @dataclass(frozen=True)
@@ -58,7 +63,10 @@ class PipelineConfig:
     depth_prior: with ``depth="learned"``, refine the prediction with the raw depth in the
       batch (the paper's optional depth prior) when it is present.
     crop_size, crop_margin: ROI crop side (pixels) and margin (fraction of the box side).
-    ransac: :class:`~singref6d_jax.pose.RansacConfig`.
+    ransac: :class:`~singref6d_jax.pose.RansacConfig` (hypotheses and acceptance).
+    verify: :class:`~singref6d_jax.verify.VerifyConfig` of the dense verification of the
+      pose hypotheses against both views' depth and masks (beyond the paper), or ``None``
+      for match-only RANSAC (the paper's pose stage).
     sift: :class:`~singref6d_jax.matching.sift.SiftConfig` for the SIFT matcher.
     depth_model: ``SingRefDepthConfig`` of the learned depth model.
     loftr: ``LoFTRConfig`` of the matcher.
@@ -69,6 +77,7 @@ class PipelineConfig:
     crop_size: int = 256
     crop_margin: float = 0.1
     ransac: RansacConfig = field(default_factory=lambda: RansacConfig(inlier_threshold=0.01))
+    verify: Optional[VerifyConfig] = field(default_factory=VerifyConfig)
     sift: SiftConfig = field(default_factory=lambda: SiftConfig(num_slots=1024))
     depth_model: Any = None
     loftr: Any = None
@@ -154,9 +163,7 @@ def validate_batch(batch: Mapping, cfg: PipelineConfig, *, with_query: bool = Tr
         T = np.asarray(_req(batch, "T_ref"))
         if T.shape != (B, 4, 4):
             raise ValueError(f"T_ref: got shape {T.shape}, expected {(B, 4, 4)}")
-        if not np.all(np.isfinite(T)):
-            raise ValueError("T_ref: got non-finite entries, expected finite object->camera poses")
-        out["T_ref"] = T.astype(np.float32)
+        out["T_ref"] = check_rigid_pose(T, "T_ref")
     out["key"] = batch.get("key")
     return out
 
@@ -165,19 +172,20 @@ def validate_batch(batch: Mapping, cfg: PipelineConfig, *, with_query: bool = Tr
 
 def _crop(rgb, mask, K, depth, cfg: PipelineConfig):
     hw = (cfg.crop_size, cfg.crop_size)
-    f = lambda r, m, k, d: crop_view(r, m, k, d, out_hw=hw, margin=cfg.crop_margin)
-    if depth is None:
-        return jax.vmap(lambda r, m, k: crop_view(r, m, k, None, out_hw=hw,
-                                                  margin=cfg.crop_margin))(rgb, mask, K)
-    return jax.vmap(f)(rgb, mask, K, depth)
+    return jax.vmap(lambda r, m, k, d: crop_view(r, m, k, d, out_hw=hw,
+                                                 margin=cfg.crop_margin))(rgb, mask, K, depth)
 
 
-def _predict_depth(params, crop, raw_depth, cfg: PipelineConfig):
-    """Metric depth of a batch of crops ``[B, s, s]`` (metres) and a per-image flag of
-    whether the raw-depth prior was used."""
+def _predict_depth(params, rgb, raw_depth, cfg: PipelineConfig):
+    """Metric depth of full frames ``rgb`` ``[B, H, W, 3]`` uint8 -> ``[B, H, W]`` metres, and
+    a per-image flag of whether the raw-depth prior was used.
+
+    The same function the trainer applies (``singref_depth.predict_depth``): the official
+    Depth-Anything-V2 preprocessing of the whole frame (shorter side to
+    ``depth_model.depth.input_size`` = 518, multiples of 14, cubic), the frozen DAv2 with the
+    token scalers and the dynamic scale layer, align-corners bilinear back to ``H x W``."""
     from singref6d_jax.models import singref_depth
 
-    rgb = jnp.clip(crop.rgb / 255.0, 0.0, 1.0)
     depth, prior_used = singref_depth.predict_depth_traced(
         {"depth": params["depth"], "scaler": params["scaler"]}, cfg.depth_model, rgb,
         depth_prior=raw_depth if cfg.depth_prior else None)
@@ -185,17 +193,24 @@ def _predict_depth(params, crop, raw_depth, cfg: PipelineConfig):
 
 
 def _encode_side(params, rgb, mask, K, depth, cfg: PipelineConfig):
-    """Crop + depth + 3-D points (+ LoFTR features) of one side of the batch (traceable)."""
-    crop = _crop(rgb, mask, K, depth, cfg)
+    """One side of the batch (traceable): metric depth of the FULL frames (learned, or the
+    batch's depth for ``depth="oracle"``), then one ROI crop of RGB, mask, depth and K
+    together, then (LoFTR) the backbone features of the crop.
+
+    Depth comes before the crop as in the paper (§3, Fig. 2 A -> B): a monocular metric
+    model reads scale from the apparent size and the context of the whole image, the
+    distribution its token scalers are trained on (``scripts/train.py`` trains on full
+    640x480 frames with the same preprocessing)."""
     if cfg.depth == "oracle":
-        d = crop.depth
+        full = depth
         prior_used = jnp.zeros(rgb.shape[:1], bool)
     else:
-        d, prior_used = _predict_depth(params, crop, crop.depth, cfg)
-    d = jnp.where(jnp.isfinite(d) & (d > 0), d, 0.0)
+        full, prior_used = _predict_depth(params, rgb, depth, cfg)
+    full = jnp.where(jnp.isfinite(full) & (full > 0), full, 0.0)
+    crop = _crop(rgb, mask, K, full, cfg)
+    d = crop.depth
     enc = {"rgb": crop.rgb, "mask": crop.mask, "K": crop.K, "box": crop.box,
-           "crop_valid": crop.valid, "depth": d, "prior_used": prior_used,
-           "points": backproject_depth(d, crop.K)}
+           "crop_valid": crop.valid, "depth": d, "prior_used": prior_used}
     if cfg.matcher == "loftr":
         from singref6d_jax.models.loftr import loftr
 
@@ -211,21 +226,31 @@ def _gray(rgb):
 def _solve(key, m: Matches, q, r, T_ref, cfg: PipelineConfig):
     B = T_ref.shape[0]
     keys = jax.random.split(key, B)
-    qp = jax.vmap(lambda k, mm, dq, dr, Kq, Kr, T: pose_from_matches(k, mm, dq, dr, Kq, Kr, T,
-                                                                      cfg.ransac))(
-        keys, m, q["depth"], r["depth"], q["K"], r["K"], T_ref)
-    valid = qp.solve.valid & q["crop_valid"] & r["crop_valid"]
+    qp = jax.vmap(lambda k, mm, dq, dr, Kq, Kr, T, mq, mr, gq, gr: pose_from_matches(
+        k, mm, dq, dr, Kq, Kr, T, cfg.ransac, mask_q=mq, mask_r=mr, gray_q=gq, gray_r=gr,
+        verify=cfg.verify))(
+        keys, m, q["depth"], r["depth"], q["K"], r["K"], T_ref, q["mask"], r["mask"],
+        _gray(q["rgb"]), _gray(r["rgb"]))
+    # the first failing stage, in pipeline order
+    empty = ~q["crop_valid"] | ~r["crop_valid"]
+    outside = ~jnp.any(q["mask"], (1, 2)) | ~jnp.any(r["mask"], (1, 2))
+    status = jnp.where(empty, st.EMPTY_MASK,
+                       jnp.where(outside, st.CROP_OUTSIDE_IMAGE, qp.solve.status))
+    valid = qp.solve.valid & (status == st.OK)
     eye = jnp.broadcast_to(jnp.eye(4, dtype=jnp.float32), qp.T_q2r.shape)
     T_q2r = jnp.where(valid[:, None, None], qp.T_q2r, eye)
     T_query = jnp.where(valid[:, None, None], qp.T_query, T_ref)
     s = cfg.crop_size
     out = {
         "T_query": T_query, "T_q2r": T_q2r, "valid": valid,
+        "status": status.astype(jnp.int32),
+        "confidence": jnp.where(valid, qp.solve.confidence, 0.0),
         "inliers": qp.solve.inliers & valid[:, None],
         "num_inliers": jnp.where(valid, qp.solve.num_inliers, 0),
         "matches": Matches(uncrop_points(m.kpts0, q["box"], (s, s)),
                            uncrop_points(m.kpts1, r["box"], (s, s)), m.score, m.valid),
         "matches_crop": m,
+        "points_query": qp.p_query, "points_ref": qp.p_ref, "point_valid": qp.point_valid,
         "depth_query": q["depth"], "depth_ref": r["depth"],
         "K_query_crop": q["K"], "K_ref_crop": r["K"],
         "box_query": q["box"], "box_ref": r["box"],
@@ -244,7 +269,6 @@ def _broadcast_ref(r: dict, B: int) -> dict:
 
 @partial(jax.jit, static_argnames=("cfg",))
 def _encode_jit(params, rgb, mask, K, depth, cfg):
-    TRACE_COUNT["crop"] += 1
     return _encode_side(params, rgb, mask, K, depth, cfg)
 
 
@@ -254,7 +278,6 @@ def _core_loftr(params, q_in, ref, T_ref, key, cfg):
     reference -> pose."""
     from singref6d_jax.models.loftr import loftr
 
-    TRACE_COUNT["core"] += 1
     q = _encode_side(params, *q_in, cfg)
     B = T_ref.shape[0]
     ref = _broadcast_ref(ref, B)
@@ -265,7 +288,6 @@ def _core_loftr(params, q_in, ref, T_ref, key, cfg):
 
 @partial(jax.jit, static_argnames=("cfg",))
 def _pose_jit(key, m, q, r, T_ref, cfg):
-    TRACE_COUNT["pose"] += 1
     return _solve(key, m, q, _broadcast_ref(r, T_ref.shape[0]), T_ref, cfg)
 
 
@@ -275,7 +297,8 @@ def _key(k):
 
 def encode_reference(params: Optional[Mapping], ref_batch: Mapping,
                      config: PipelineConfig) -> dict:
-    """Encode reference views once: crop, depth, 3-D points and (LoFTR) backbone features.
+    """Encode reference views once: full-frame depth, the crop (RGB, mask, depth, K) and
+    (LoFTR) the crop's backbone features.
 
     Args:
       params: the param tree (``None`` is fine for ``depth="oracle"``, ``matcher="sift"``).
@@ -310,10 +333,17 @@ def infer(params: Optional[Mapping], batch: Mapping, config: PipelineConfig = No
       valid), ``T_q2r`` ``[B, 4, 4]`` (identity where not valid), ``valid`` ``[B]``,
       ``matches`` (:class:`Matches` in full-image pixels of each image, ``[B, N]``),
       ``matches_crop`` (crop pixels), ``inliers`` ``[B, N]``, ``num_inliers`` ``[B]``,
-      ``depth_query``/``depth_ref`` ``[B, s, s]`` crop depth maps (metres) with their crop
-      intrinsics ``K_query_crop``/``K_ref_crop`` and boxes ``box_query``/``box_ref``.
-      ``valid`` is False when a mask is empty, the depth has no valid pixels at the
-      matches, or RANSAC finds no consistent pose; poses are never NaN.
+      ``depth_query``/``depth_ref`` ``[B, s, s]`` crop depth maps (metres; the full-frame
+      prediction cropped) with their crop intrinsics ``K_query_crop``/``K_ref_crop`` and
+      boxes ``box_query``/``box_ref``; ``points_query``/``points_ref`` ``[B, N, 3]`` and
+      ``point_valid`` ``[B, N]``: the 3-D correspondences given to RANSAC (each camera's
+      frame, metres); ``status`` ``[B]`` int32 (:mod:`singref6d_jax.status`; ``0 = ok``,
+      the only code with ``valid``; ``status_names(out["status"])`` gives the names) and
+      ``confidence`` ``[B]`` in [0, 1] (the dense verification score, or the inlier
+      fraction with ``verify=None``; 0 where not valid). Poses are never NaN.
+    Raises:
+      ValueError naming the argument for malformed input, including intrinsics that are not
+      pinhole matrices with positive focal lengths and ``T_ref`` that is not rigid.
     """
     if config is None:
         raise ValueError("config: got None, expected a PipelineConfig")
@@ -323,12 +353,13 @@ def infer(params: Optional[Mapping], batch: Mapping, config: PipelineConfig = No
         b = validate_batch(batch, config, with_ref=False)
         T = np.asarray(_req(batch, "T_ref"))
         B = b["query_rgb"].shape[0]
-        if T.shape != (B, 4, 4) or not np.all(np.isfinite(T)):
-            raise ValueError(f"T_ref: got shape {T.shape}, expected finite {(B, 4, 4)}")
+        if T.shape != (B, 4, 4):
+            raise ValueError(f"T_ref: got shape {T.shape}, expected {(B, 4, 4)}")
+        T = check_rigid_pose(T, "T_ref")
         nb = int(ref_cache["depth"].shape[0])
         if nb not in (1, B):
             raise ValueError(f"ref_cache: got batch {nb}, expected 1 or {B} (the query batch)")
-        b["T_ref"] = T.astype(np.float32)
+        b["T_ref"] = T
     key = _key(b["key"])
     q_in = (b["query_rgb"], b["query_mask"], b["K_query"], b.get("query_depth"))
     if config.matcher == "loftr":

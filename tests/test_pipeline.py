@@ -66,13 +66,15 @@ def test_oracle_sift_recovers_pose(pairs):
 def test_learned_loftr_one_jit_shapes_and_never_nan(pairs, learned):
     params, cfg = learned
     b = _batch(pairs, depth=False)
-    n0 = pl.TRACE_COUNT["core"]
+    n0 = pl._core_loftr._cache_size()
     out = infer(params, b, cfg)
     out2 = infer(params, {**b, "key": jax.random.PRNGKey(0)}, cfg)
-    assert pl.TRACE_COUNT["core"] == n0 + 1               # one trace per shape
+    assert pl._core_loftr._cache_size() == n0 + 1         # one trace per shape
     assert out["depth_query"].shape == (2, 64, 64) and out["matches"].kpts0.shape == (2, 64, 2)
     assert np.all(np.isfinite(np.asarray(out["T_query"])))
-    assert np.all(np.asarray(out["depth_query"]) > 0)
+    dq = np.asarray(out["depth_query"])            # 0 only where the crop leaves the image
+    inside = _crop_of(np.ones(b["query_rgb"].shape[:3], np.float32), b, "query", cfg) > 0
+    assert np.all(dq[inside] > 0) and np.all(dq[~inside] == 0) and inside.mean() > 0.5
     np.testing.assert_array_equal(np.asarray(out["T_query"]), np.asarray(out2["T_query"]))
     v = np.asarray(out["matches"].valid)
     assert v.any()                                       # threshold 0: random weights match
@@ -136,3 +138,136 @@ def test_bad_input_and_invalid_pairs(pairs, learned):
     params, lcfg = learned
     out = infer(params, {**_batch(pairs, depth=False), "query_mask": qm}, lcfg)
     assert not bool(out["valid"][0]) and np.all(np.isfinite(np.asarray(out["T_query"])))
+
+
+def _crop_of(full, b, side, cfg):
+    """Crop a full-frame map the way the pipeline crops (roi.crop_view, nearest)."""
+    from singref6d_jax.roi import crop_view
+
+    K = b["K_query" if side == "query" else "K_ref"]
+    return np.stack([np.asarray(crop_view(b[f"{side}_rgb"][i], b[f"{side}_mask"][i], K[i],
+                                          full[i], out_hw=(cfg.crop_size,) * 2,
+                                          margin=cfg.crop_margin).depth)
+                     for i in range(len(full))])
+
+
+def test_learned_depth_runs_on_the_full_frame_then_crops(pairs, learned):
+    """Depth is predicted on the whole frame (the paper's order) and then cropped: the crop
+    depth equals cropping ``predict_depth`` of the full frame exactly, and it changes when
+    pixels outside the crop change (the model sees the context)."""
+    params, cfg = learned
+    b = _batch(pairs, depth=False)
+    out = infer(params, b, cfg)
+    dp = {"depth": params["depth"], "scaler": params["scaler"]}
+    for side in ("query", "ref"):
+        full = np.asarray(sd.predict_depth(dp, cfg.depth_model, b[f"{side}_rgb"]))
+        np.testing.assert_array_equal(np.asarray(out[f"depth_{side}"]),
+                                      _crop_of(full, b, side, cfg), err_msg=side)
+    # repaint everything outside the query crop box: the crop's pixels are unchanged, its
+    # depth is not
+    box = np.asarray(out["box_query"])
+    rgb = b["query_rgb"].copy()
+    H, W = rgb.shape[1:3]
+    vv, uu = np.mgrid[0:H, 0:W]
+    for i in range(len(rgb)):
+        x0, y0, x1, y1 = box[i]
+        outside = (uu < np.floor(x0) - 1) | (uu > np.ceil(x1) + 1) | (vv < np.floor(y0) - 1) \
+            | (vv > np.ceil(y1) + 1)
+        assert outside.any()
+        rgb[i][outside] = 255 - rgb[i][outside]
+    out2 = infer(params, {**b, "query_rgb": rgb}, cfg)
+    np.testing.assert_array_equal(np.asarray(out2["box_query"]), box)
+    d1, d2 = np.asarray(out["depth_query"]), np.asarray(out2["depth_query"])
+    assert np.abs(d1 - d2).max() > 1e-4 * np.abs(d1).max()
+    np.testing.assert_array_equal(np.asarray(out2["depth_ref"]), np.asarray(out["depth_ref"]))
+
+
+def test_training_and_inference_share_the_depth_preprocessing(pairs, learned):
+    """scripts/train.py's model (``train.singref_model``) and infer compute the same full-frame
+    depth: one preprocessing function, not two."""
+    from singref6d_jax import train
+
+    params, cfg = learned
+    b = _batch(pairs, depth=False)
+    spec = train.singref_model(cfg.depth_model, jax.random.PRNGKey(0),
+                               depth_params=params["depth"])
+    spec_params = {**spec.params, "scaler": params["scaler"]}
+    full = np.asarray(spec.apply(spec_params, b["query_rgb"]))
+    assert full.shape == b["query_rgb"].shape[:3]
+    out = infer(params, b, cfg)
+    np.testing.assert_array_equal(np.asarray(out["depth_query"]), _crop_of(full, b, "query", cfg))
+
+
+def test_query_and_reference_of_different_sizes_compile_once(learned):
+    """Query and reference frames may differ in size; a batch compiles once per shape pair."""
+    params, cfg = learned
+    q = [make_pair("box", angle_deg=20, hw=(104, 136), distance=0.25, seed=s) for s in (3, 4)]
+    r = [make_pair("box", angle_deg=20, hw=(80, 112), distance=0.25, seed=s) for s in (3, 4)]
+    b = _batch(q, depth=False)
+    rb = _batch(r, depth=False)
+    b.update({k: rb[k] for k in ("ref_rgb", "ref_mask", "K_ref")})
+    n0, e0 = pl._core_loftr._cache_size(), pl._encode_jit._cache_size()
+    out = infer(params, b, cfg)
+    infer(params, {**b, "key": jax.random.PRNGKey(3)}, cfg)
+    assert pl._core_loftr._cache_size() == n0 + 1       # the 104x136 query program
+    assert pl._encode_jit._cache_size() == e0 + 1       # the 80x112 reference encoding
+    assert out["depth_ref"].shape == (2, cfg.crop_size, cfg.crop_size)
+    assert np.all(np.isfinite(np.asarray(out["T_query"])))
+
+
+def _non_rigid(T):
+    """The issue's non-rigid poses: rotation scaled x2, a reflection, a bottom row of ones."""
+    scaled, refl, row = T.copy(), T.copy(), T.copy()
+    scaled[0, :3, :3] *= 2
+    refl[0, :3, 0] *= -1
+    row[0, 3] = 1.0
+    return {"not orthonormal": scaled, "reflection": refl, "bottom row": row}
+
+
+def test_non_rigid_T_ref_and_bad_intrinsics_are_errors(pairs, learned):
+    cfg = PipelineConfig(depth="oracle", matcher="sift", crop_size=64)
+    b = _batch(pairs)
+    for why, T in _non_rigid(b["T_ref"]).items():
+        with pytest.raises(ValueError, match=rf"T_ref\[0\].*{why}"):
+            infer(None, {**b, "T_ref": T}, cfg)
+    K = b["K_query"].copy()
+    K[1, 0, 0] *= -1
+    with pytest.raises(ValueError, match=r"K_query\[1\].*fx"):
+        infer(None, {**b, "K_query": K}, cfg)
+    both = {**b, "K_query": K, "K_ref": K.copy()}
+    with pytest.raises(ValueError, match="K_query"):
+        infer(None, both, cfg)
+    K2 = b["K_ref"].copy()
+    K2[0, 2] = [0, 0, 2]
+    with pytest.raises(ValueError, match=r"K_ref\[0\].*last row"):
+        infer(None, {**b, "K_ref": K2}, cfg)
+    # the reference-cache path checks T_ref too
+    params, lcfg = learned
+    lb = _batch(pairs, depth=False)
+    cache = encode_reference(params, {k: lb[k] for k in ("ref_rgb", "ref_mask", "K_ref")}, lcfg)
+    q = {k: v for k, v in lb.items() if not k.startswith("ref_") and k != "K_ref"}
+    for why, T in _non_rigid(lb["T_ref"]).items():
+        with pytest.raises(ValueError, match=rf"T_ref\[0\].*{why}"):
+            infer(params, {**q, "T_ref": T}, lcfg, ref_cache=cache)
+
+
+def test_every_pair_has_a_status_and_a_confidence(pairs):
+    from singref6d_jax.status import EMPTY_MASK, OK, status_names
+
+    cfg = PipelineConfig(depth="oracle", matcher="sift", crop_size=128)
+    b = _batch(pairs)
+    qm = b["query_mask"].copy()
+    qm[1] = False
+    out = infer(None, {**b, "query_mask": qm}, cfg)
+    st, conf = np.asarray(out["status"]), np.asarray(out["confidence"])
+    assert st.dtype == np.int32 and st.tolist() == [OK, EMPTY_MASK]
+    assert status_names(st) == ["ok", "empty_mask"]
+    np.testing.assert_array_equal(np.asarray(out["valid"]), st == OK)
+    assert 0.2 < conf[0] <= 1.0 and conf[1] == 0.0
+    # mirrored depth on the query: the matches are the same, their 3-D points are not rigid
+    mir = {**b, "query_depth": b["query_depth"][:, :, ::-1].copy()}
+    out = infer(None, mir, cfg)
+    assert not np.asarray(out["valid"]).any()
+    assert set(status_names(out["status"])) <= {"no_consensus", "degenerate_inliers",
+                                                "rejected_by_verification",
+                                                "no_depth_at_matches"}

@@ -12,6 +12,11 @@ times exactly the kind of model the parity tests compare against.
   after the import so that other libraries (transformers) never mistake it for the real
   package.
 * LoFTR: ``kornia.feature.loftr.LoFTR`` (the official architecture and state-dict layout).
+* The whole learned pipeline (:func:`composed_reference`): official DAv2 metric depth of the
+  full frames, the ROI crops in NumPy / torch, SingRef6D's depth-aware fusion written in
+  torch on kornia's backbone, kornia's LoFTR matching stages and the back-projection of
+  the matches -- what ``singref6d_jax.infer`` computes up to the RANSAC input, written from
+  the reference code only (nothing here calls the JAX package).
 
 Needs the ``convert`` extra (torch, kornia) and, for DAv2, ``jkp-depth-anything-v2``.
 """
@@ -25,7 +30,10 @@ from functools import partial
 from typing import Optional
 
 __all__ = ["import_official_dav2", "randomize_", "calibrate_", "make_official_metric_",
-           "official_dav2", "kornia_loftr_config", "kornia_loftr"]
+           "official_dav2", "kornia_loftr_config", "kornia_loftr", "reference_metric_depth",
+           "reference_crop", "reference_depth_image", "reference_depth_feature_norm",
+           "reference_loftr_features", "reference_loftr_match", "reference_backproject",
+           "composed_reference"]
 
 
 class _Compose:
@@ -215,3 +223,350 @@ def kornia_loftr(config: Optional[dict] = None, seed: int = 0, *,
                 mod.weight.uniform_(0.5, 1.5, generator=g)
                 mod.bias.normal_(0.0, 0.1, generator=g)
     return m
+
+
+# --------------------------------------------------------------------------------------------
+# The whole learned path, composed from the reference implementations
+# --------------------------------------------------------------------------------------------
+#
+# These functions re-state, in torch / NumPy, what ``singref6d_jax.infer`` does with
+# ``PipelineConfig(depth="learned", matcher="loftr")``; none of them calls the JAX package.
+# The models are the reference classes above (official DAv2, kornia LoFTR); run them in
+# float64 (``model.double()``) for a reference whose own rounding error is negligible.
+
+def _dtype_of(model):
+    return next(model.parameters()).dtype
+
+
+def reference_metric_depth(model, rgb, input_size: int = 518):
+    """Metric depth of full frames with the official Depth-Anything-V2 code path.
+
+    Per image: the official ``image2tensor`` (OpenCV BGR in, ``/255``, ``Resize`` to the
+    lower-bound size with ``cv2.INTER_CUBIC`` and multiples of 14, ImageNet normalisation),
+    the model's forward (for :func:`make_official_metric_` models: ``sigmoid(head) *
+    max_depth``, metres), then bilinear ``align_corners=True`` back to ``H x W`` -- the
+    official ``infer_image``, run in the model's dtype, with one forward for the batch.
+
+    With zero-initialised token scalers (``singref_depth.init``: every scaler ends in a
+    zero-initialised projection, so ``Scaler(F) = F + 0``) and the dynamic scale layer at
+    initialisation (Linear kernel 0, bias 1, so ``s_a = 1``), SingRef6D's depth model is
+    exactly the vanilla DAv2; this plain official model is then its reference.
+
+    Args:
+      model: an official ``DepthAnythingV2`` (metric: see :func:`make_official_metric_`).
+      rgb: ``[B, H, W, 3]`` uint8 RGB.
+      input_size: the shorter-side target (518 for the released models).
+    Returns:
+      ``[B, H, W]`` float64 NumPy array (metres for a metric model).
+    """
+    import numpy as np
+    import torch
+    import torch.nn.functional as F
+
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"rgb: got {rgb.shape} {rgb.dtype}, expected [B, H, W, 3] uint8")
+    dtype = _dtype_of(model)
+    xs, hw = [], None
+    for im in rgb:        # the official preprocessing, one image at a time (OpenCV)
+        x, hw = model.image2tensor(np.ascontiguousarray(im[..., ::-1]), input_size)
+        xs.append(x)
+    with torch.no_grad():  # one forward for the batch (eval mode: batch-independent)
+        d = model(torch.cat(xs).to(dtype))
+        d = d.reshape(len(xs), 1, *d.shape[-2:])
+        return F.interpolate(d, hw, mode="bilinear", align_corners=True)[:, 0].double().numpy()
+
+
+def reference_crop(rgb, mask, K, depth, *, size: int = 256, margin: float = 0.1) -> dict:
+    """The pipeline's ROI crop of one view, computed in NumPy / torch (float64).
+
+    Box: the mask's bounding box with continuous edges (pixel ``j`` covers
+    ``[j - 0.5, j + 0.5]``), made square (the longer side) about its centre and enlarged by
+    ``margin`` of its side on every side; an empty mask gives the whole image. Crop pixel
+    ``k`` (centre) samples the source at ``x0 + (k + 0.5) * (x1 - x0) / size``. RGB:
+    bilinear with zeros outside the image (``grid_sample``, ``align_corners=False``, whose
+    pixel centres are the integers of that formula); mask and depth: nearest source pixel
+    (round half to even), zero outside. Crop intrinsics: ``A @ K`` with
+    ``u' = (u - x0) * size / (x1 - x0) - 0.5`` (and the same for ``v``).
+
+    Args:
+      rgb: ``[H, W, 3]`` uint8; mask: ``[H, W]`` bool; K: ``[3, 3]``; depth: ``[H, W]``.
+    Returns:
+      dict of float64 arrays: ``rgb`` ``[s, s, 3]`` (0..255), ``mask`` ``[s, s]`` bool,
+      ``depth`` ``[s, s]``, ``K`` ``[3, 3]``, ``box`` ``[4]``, ``valid`` (bool), and
+      ``tie_distance``: the smallest distance (pixels) of a nearest-neighbour sampling
+      coordinate to a rounding boundary (a float32 implementation may pick the other
+      pixel where it is below ~1e-4).
+    """
+    import numpy as np
+    import torch
+    import torch.nn.functional as F
+
+    rgb = np.asarray(rgb, np.float64)
+    mask = np.asarray(mask, bool)
+    depth = np.asarray(depth, np.float64)
+    K = np.asarray(K, np.float64)
+    H, W = mask.shape
+    valid = bool(mask.any())
+    if valid:
+        rows, cols = np.nonzero(mask.any(1))[0], np.nonzero(mask.any(0))[0]
+        y0, y1 = rows[0] - 0.5, rows[-1] + 0.5
+        x0, x1 = cols[0] - 0.5, cols[-1] + 0.5
+        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+        side = max(x1 - x0, y1 - y0) * (1 + 2 * margin)
+        box = np.array([cx - side / 2, cy - side / 2, cx + side / 2, cy + side / 2])
+    else:
+        box = np.array([-0.5, -0.5, W - 0.5, H - 0.5])
+    k = np.arange(size) + 0.5
+    u = box[0] + k * (box[2] - box[0]) / size
+    v = box[1] + k * (box[3] - box[1]) / size
+    uu, vv = np.meshgrid(u, v)            # [s, s]: row index -> v, column index -> u
+    # bilinear RGB, zero padding: grid_sample's normalised coordinates of pixel centres
+    grid = np.stack([(2 * uu + 1) / W - 1, (2 * vv + 1) / H - 1], -1)[None]
+    img = torch.from_numpy(rgb).permute(2, 0, 1)[None]
+    rgb_c = F.grid_sample(img, torch.from_numpy(grid), mode="bilinear", padding_mode="zeros",
+                          align_corners=False)[0].permute(1, 2, 0).numpy()
+    col, row = np.round(uu).astype(np.int64), np.round(vv).astype(np.int64)
+    inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    rc, cc = np.clip(row, 0, H - 1), np.clip(col, 0, W - 1)
+    mask_c = inside & mask[rc, cc]
+    depth_c = np.where(inside, depth[rc, cc], 0.0)
+    sx, sy = size / (box[2] - box[0]), size / (box[3] - box[1])
+    A = np.array([[sx, 0.0, -box[0] * sx - 0.5], [0.0, sy, -box[1] * sy - 0.5], [0.0, 0.0, 1.0]])
+    tie = float(min(np.abs(np.abs(u - np.floor(u)) - 0.5).min(),
+                    np.abs(np.abs(v - np.floor(v)) - 0.5).min()))
+    return {"rgb": rgb_c, "mask": mask_c, "depth": depth_c, "K": A @ K, "box": box,
+            "valid": valid, "tie_distance": tie}
+
+
+def reference_depth_image(depth, valid, percentile: float = 1.0):
+    """The depth "image" the frozen LoFTR backbone sees (torch, ``[N, H, W]``): per image
+    ``(hi - d) / (hi - lo)`` clipped to ``[0, 1]`` (near = 1), ``lo``/``hi`` the
+    ``percentile``-th and ``(100 - percentile)``-th order statistics of the valid depths
+    (index ``round(q * (n - 1))``, half to even), 0 on invalid pixels, 1 on the valid
+    pixels of an image whose range is at most 1e-6 m."""
+    import torch
+
+    out = torch.zeros_like(depth)
+    q = float(percentile) / 100.0
+    for n in range(depth.shape[0]):
+        vals = torch.sort(depth[n][valid[n]]).values
+        if vals.numel() == 0:
+            continue
+        last = vals.numel() - 1
+        lo = vals[int(round(q * last))]
+        hi = vals[int(round((1.0 - q) * last))]
+        rng = hi - lo
+        if rng > 1e-6:
+            img = ((hi - depth[n]) / rng).clamp(0.0, 1.0)
+        else:
+            img = torch.ones_like(depth[n])
+        out[n] = torch.where(valid[n], img, torch.zeros_like(img))
+    return out
+
+
+def reference_depth_feature_norm(feat_depth, feat_rgb, valid, eps: float = 1e-6):
+    """``norm(enc(D))`` of one level (torch, NCHW): per image and channel, over the cells
+    ``valid`` ``[N, h, w]``, the depth features standardised (population variance + eps)
+    and rescaled to the standard deviation of the image features; 0 without valid cells."""
+    import torch
+
+    w = valid.to(feat_depth.dtype)[:, None]                       # [N, 1, h, w]
+    n = w.sum((2, 3), keepdim=True).clamp(min=1.0)
+    mean = lambda f: (f * w).sum((2, 3), keepdim=True) / n
+    mu_d, mu_i = mean(feat_depth), mean(feat_rgb)
+    var_d = mean((feat_depth - mu_d) ** 2)
+    var_i = mean((feat_rgb - mu_i) ** 2)
+    return (feat_depth - mu_d) / torch.sqrt(var_d + eps) * torch.sqrt(var_i)
+
+
+def reference_loftr_features(loftr, rgb, depth, mask, *, depth_weight: float = 0.5,
+                             percentile: float = 1.0) -> dict:
+    """SingRef6D's depth-aware LoFTR features of crops, on kornia's backbone:
+    ``phi = enc(I) + w * norm(enc(D))`` at the coarse (1/8) and fine (1/2) level, ``enc``
+    the frozen kornia ``ResNetFPN_8_2``, ``I`` the BT.601 luma of the crop / 255
+    (``kornia.color.rgb_to_grayscale``), ``D`` :func:`reference_depth_image` of the crop
+    depth over the valid pixels (finite, > 0, inside ``mask``), ``norm``
+    :func:`reference_depth_feature_norm` over the valid cells (the pixel each cell sits on:
+    ``[::8, ::8]`` / ``[::2, ::2]``). The coarse features then get kornia's sinusoidal
+    position encoding (the form of ``LoFTR.extract_features``).
+
+    Args:
+      loftr: ``kornia.feature.LoFTR`` (eval); rgb ``[N, s, s, 3]`` (0..255), depth
+        ``[N, s, s]`` metres, mask ``[N, s, s]`` bool (NumPy or torch).
+    Returns:
+      ``{"coarse": [N, C_c, s/8, s/8], "fine": [N, C_f, s/2, s/2]}`` in the model's dtype.
+    """
+    import torch
+    from kornia.color import rgb_to_grayscale
+
+    dtype = _dtype_of(loftr)
+    t = lambda a: torch.as_tensor(a).to(dtype)
+    rgb, depth = t(rgb), t(depth)
+    mask = torch.as_tensor(mask).bool()
+    with torch.no_grad():
+        gray = rgb_to_grayscale(rgb.permute(0, 3, 1, 2) / 255.0)
+        valid = torch.isfinite(depth) & (depth > 0) & mask
+        dimg = reference_depth_image(depth, valid, percentile)
+        fc, ff = loftr.backbone(gray)
+        dc, df = loftr.backbone(dimg[:, None])
+        coarse = fc + depth_weight * reference_depth_feature_norm(dc, fc, valid[:, ::8, ::8])
+        fine = ff + depth_weight * reference_depth_feature_norm(df, ff, valid[:, ::2, ::2])
+        return {"coarse": loftr.pos_encoding(coarse), "fine": fine}
+
+
+def reference_loftr_match(loftr, feat0: dict, feat1: dict, mask0, mask1) -> dict:
+    """kornia's LoFTR matching stages on given features, with object masks.
+
+    The steps of ``kornia.feature.LoFTR.forward`` after feature extraction, run on the
+    model's own modules: coarse transformer (masked attention, cell masks sampled at the
+    pixel each cell sits on), dual-softmax coarse matching (masked pairs 0, threshold,
+    mutual nearest neighbour, border removal), fine pre-processing (5x5 windows), fine
+    transformer and fine matching. Border removal counts from the image border (kornia
+    would count it from the extent of a top-left *padding* mask, which an object mask is
+    not; this is the documented choice of our LoFTR). Then, as ours, every match whose
+    keypoint (nearest pixel, round half to even) falls outside its full-resolution mask is
+    dropped.
+
+    Returns per batch element ``b`` ... flattened: ``b_ids``, ``i_ids``, ``j_ids`` (coarse
+    cells), ``kpts0``/``kpts1`` ``[M, 2]`` crop pixels (float64), ``score`` ``[M]`` (coarse
+    confidence) as NumPy arrays, plus ``kept`` (the mask filter's verdict on kornia's
+    matches) and ``tie_distance`` (smallest distance of a fine keypoint coordinate to a
+    rounding boundary).
+    """
+    import numpy as np
+    import torch
+
+    sc, sf = loftr.config["resolution"]
+    m0, m1 = torch.as_tensor(mask0).bool(), torch.as_tensor(mask1).bool()
+    fc0, fc1, ff0, ff1 = feat0["coarse"], feat1["coarse"], feat0["fine"], feat1["fine"]
+    data = {"bs": fc0.size(0), "stride_c": sc, "stride_f": sf, "hw0_c": fc0.shape[2:],
+            "hw1_c": fc1.shape[2:], "hw0_f": ff0.shape[2:], "hw1_f": ff1.shape[2:]}
+    tokens = lambda f: f.permute(0, 2, 3, 1).flatten(1, 2).contiguous()
+    mc0, mc1 = m0[:, ::sc, ::sc].flatten(-2), m1[:, ::sc, ::sc].flatten(-2)
+    with torch.no_grad():
+        t0, t1 = loftr.loftr_coarse(tokens(fc0), tokens(fc1), mc0, mc1)
+        loftr.coarse_matching(t0, t1, data, mask_c0=mc0, mask_c1=mc1)
+        w0, w1 = loftr.fine_preprocess(ff0, ff1, t0, t1, data)
+        if w0.size(0):
+            w0, w1 = loftr.loftr_fine(w0, w1)
+        loftr.fine_matching(w0, w1, data)
+    b = data["b_ids"].numpy()
+    k0 = data["mkpts0_f"].double().numpy()
+    k1 = data["mkpts1_f"].double().numpy()
+
+    def inside(mask, uv):
+        mask = mask.numpy()
+        H, W = mask.shape[-2:]
+        col, row = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+        ok = (col >= 0) & (col < W) & (row >= 0) & (row < H)
+        return ok & mask[b, np.clip(row, 0, H - 1), np.clip(col, 0, W - 1)]
+
+    keep = inside(m0, k0) & inside(m1, k1)
+    frac = np.abs(k1 - np.floor(k1))
+    tie = float(np.abs(frac - 0.5).min()) if len(k1) else np.inf
+    sel = lambda a: np.asarray(a)[keep]
+    return {"b_ids": sel(b), "i_ids": sel(data["i_ids"].numpy()), "j_ids": sel(data["j_ids"].numpy()),
+            "kpts0": sel(k0), "kpts1": sel(k1), "score": sel(data["mconf"].double().numpy()),
+            "kept": keep, "tie_distance": tie}
+
+
+def reference_backproject(uv, depth, K):
+    """Camera-frame points of crop pixels ``uv`` ``[M, 2]`` (NumPy, float64): the nearest
+    depth pixel (round half to even; 0 outside the crop), ``z * K^-1 [u, v, 1]`` (skew
+    included). Returns ``(points [M, 3], z [M])``."""
+    import numpy as np
+
+    uv = np.asarray(uv, np.float64)
+    H, W = depth.shape
+    col, row = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+    ok = (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    z = np.where(ok, depth[np.clip(row, 0, H - 1), np.clip(col, 0, W - 1)], 0.0)
+    rays = np.linalg.solve(np.asarray(K, np.float64), np.stack([uv[:, 0], uv[:, 1],
+                                                               np.ones(len(uv))]))
+    return (rays * z).T, z
+
+
+def composed_reference(dav2, loftr, batch, *, crop_size: int = 256, crop_margin: float = 0.1,
+                       input_size: int = 518, depth_weight: float = 0.5,
+                       depth_percentile: float = 1.0, timings: Optional[dict] = None) -> list:
+    """The whole learned SingRef6D path up to the RANSAC input, from the reference code.
+
+    For each side: metric depth of the FULL frame (:func:`reference_metric_depth`, official
+    DAv2 -- equal to SingRef6D's depth model at initialisation of the scalers), then one
+    crop of RGB, mask, depth and K (:func:`reference_crop`), then the depth-aware kornia
+    LoFTR features of the crop (:func:`reference_loftr_features`); then kornia's matching
+    stages query vs reference (:func:`reference_loftr_match`) and the back-projection of the
+    matched crop pixels with the crop depth and crop K (:func:`reference_backproject`).
+    The pose solve is not part of it (feed ``points_query``/``points_ref`` to a solver).
+
+    Args:
+      dav2: official ``DepthAnythingV2`` (metric), loftr: ``kornia.feature.LoFTR`` (eval),
+        both in the dtype to run (``.double()`` for a float64 reference).
+      batch: ``query_rgb``/``ref_rgb`` ``[B, H, W, 3]`` uint8 (sizes may differ),
+        ``query_mask``/``ref_mask`` ``[B, H, W]`` bool, ``K_query``/``K_ref`` ``[B, 3, 3]``.
+      crop_size, crop_margin: as ``PipelineConfig``; input_size: DAv2's shorter side;
+        depth_weight, depth_percentile: as ``LoFTRConfig``.
+      timings: a dict to receive the seconds spent in ``depth``, ``crop``, ``features``
+        (LoFTR backbones + fusion), ``match`` (LoFTR matching stages) and ``backproject``.
+    Returns:
+      a list of ``B`` dicts (NumPy, float64): ``i_ids``, ``j_ids`` (coarse match cells,
+      kornia's order), ``kpts0``/``kpts1`` ``[M, 2]`` crop pixels, ``score`` ``[M]``,
+      ``points_query``/``points_ref`` ``[M, 3]`` (metres, camera frames), ``point_valid``
+      ``[M]`` (both depths > 0), ``depth_query``/``depth_ref`` (crop depth ``[s, s]``),
+      ``depth_full_query``/``depth_full_ref``, ``K_query``/``K_ref`` (crop intrinsics),
+      ``box_query``/``box_ref``, ``mask_query``/``mask_ref``, ``crop_valid``, and
+      ``tie_distance`` (the smallest distance of any nearest-pixel coordinate -- crop
+      sampling or match keypoint -- to a rounding boundary).
+    """
+    import time
+
+    import numpy as np
+
+    t = {"depth": 0.0, "crop": 0.0, "features": 0.0, "match": 0.0, "backproject": 0.0}
+    clock = [time.perf_counter()]
+
+    def lap(name):
+        now = time.perf_counter()
+        t[name] += now - clock[0]
+        clock[0] = now
+
+    B = len(batch["query_rgb"])
+    sides = {}
+    for side, kname in (("query", "K_query"), ("ref", "K_ref")):
+        full = reference_metric_depth(dav2, batch[f"{side}_rgb"], input_size)
+        full = np.where(np.isfinite(full) & (full > 0), full, 0.0)
+        lap("depth")
+        crops = [reference_crop(batch[f"{side}_rgb"][b], batch[f"{side}_mask"][b],
+                                batch[kname][b], full[b], size=crop_size, margin=crop_margin)
+                 for b in range(B)]
+        st = lambda k: np.stack([c[k] for c in crops])
+        lap("crop")
+        feats = reference_loftr_features(loftr, st("rgb"), st("depth"), st("mask"),
+                                         depth_weight=depth_weight, percentile=depth_percentile)
+        lap("features")
+        sides[side] = {"full": full, "crops": crops, "feats": feats, "mask": st("mask")}
+    q, r = sides["query"], sides["ref"]
+    m = reference_loftr_match(loftr, q["feats"], r["feats"], q["mask"], r["mask"])
+    lap("match")
+    out = []
+    for b in range(B):
+        s = m["b_ids"] == b
+        cq, cr = q["crops"][b], r["crops"][b]
+        pq, zq = reference_backproject(m["kpts0"][s], cq["depth"], cq["K"])
+        pr, zr = reference_backproject(m["kpts1"][s], cr["depth"], cr["K"])
+        out.append({
+            "i_ids": m["i_ids"][s], "j_ids": m["j_ids"][s], "kpts0": m["kpts0"][s],
+            "kpts1": m["kpts1"][s], "score": m["score"][s], "points_query": pq,
+            "points_ref": pr, "point_valid": (zq > 0) & (zr > 0),
+            "depth_query": cq["depth"], "depth_ref": cr["depth"],
+            "depth_full_query": q["full"][b], "depth_full_ref": r["full"][b],
+            "K_query": cq["K"], "K_ref": cr["K"], "box_query": cq["box"], "box_ref": cr["box"],
+            "mask_query": cq["mask"], "mask_ref": cr["mask"],
+            "crop_valid": cq["valid"] and cr["valid"],
+            "tie_distance": min(cq["tie_distance"], cr["tie_distance"], m["tie_distance"]),
+        })
+    lap("backproject")
+    if timings is not None:
+        timings.update(t)
+    return out

@@ -1,8 +1,10 @@
 """Command line: ``python -m singref6d_jax {pose,depth,match,demo}`` (also ``singref6d``).
 
 * ``pose``: query + reference images, their mask PNGs and a camera JSON
-  (``K_query``, ``K_ref`` 3x3, ``T_ref`` 4x4 object->reference camera in metres) -> a JSON
-  with ``T_query``; ``--list FILE`` runs many pairs (a JSON list or JSON-lines file of
+  (``K_query``, ``K_ref`` 3x3 pinhole intrinsics, ``T_ref`` 4x4 rigid object->reference
+  camera in metres; checked, errors name the file and field) -> a JSON with ``T_query``,
+  ``valid``, ``status`` (why a pose is invalid, :mod:`singref6d_jax.status`) and
+  ``confidence``; ``--list FILE`` runs many pairs (a JSON list or JSON-lines file of
   objects with the same fields as the flags: ``query``, ``ref``, ``query_mask``,
   ``ref_mask``, ``camera``, optional ``query_depth``/``ref_depth``) with a progress bar.
 * ``depth``: an image -> ``.npy`` (metres) + a colour PNG with a scale bar.
@@ -90,19 +92,37 @@ def read_depth(path, hw, depth_scale: float = 0.001) -> np.ndarray:
 
 
 def _read_camera(path) -> dict:
+    """``K_query``, ``K_ref`` (3x3 pinhole intrinsics) and ``T_ref`` (4x4 rigid object ->
+    reference camera, metres) from a camera JSON; ``ValueError`` naming the file and field
+    (through :func:`~singref6d_jax.geometry.check_intrinsics` and
+    :func:`~singref6d_jax.geometry.check_rigid_pose`)."""
+    from singref6d_jax.geometry import check_intrinsics, check_rigid_pose
+
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"camera JSON not found: {p}")
-    cam = json.loads(p.read_text())
+    try:
+        cam = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{p}: invalid JSON ({e})") from None
+    if not isinstance(cam, dict):
+        raise ValueError(f"{p}: got a JSON {type(cam).__name__}, expected an object with "
+                         "K_query, K_ref (3x3) and T_ref (4x4, metres)")
     out = {}
     for k, shape in (("K_query", (3, 3)), ("K_ref", (3, 3)), ("T_ref", (4, 4))):
         if k not in cam:
             raise ValueError(f"{p}: missing field {k!r}, expected K_query, K_ref (3x3) and "
                              "T_ref (4x4, metres)")
-        a = np.asarray(cam[k], np.float32)
+        try:
+            a = np.asarray(cam[k], np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{p}: field {k!r} is not an array of numbers, expected "
+                             f"{shape}") from None
         if a.size != np.prod(shape):
             raise ValueError(f"{p}: field {k!r} has {a.size} numbers, expected {shape}")
-        out[k] = a.reshape(shape)
+        a = a.reshape(shape)
+        where = f"{p}: field {k}"
+        out[k] = check_rigid_pose(a, where) if k == "T_ref" else check_intrinsics(a, where)
     return out
 
 
@@ -163,18 +183,56 @@ def _cmd_pose(args) -> int:
     for item in tqdm(items, disable=len(items) < 2, desc="pairs"):
         b = _pair_batch(item, args.depth_scale, config.depth == "oracle")
         out = infer(params, b, config)
-        results.append({"query": item["query"], "ref": item["ref"],
-                        "valid": bool(out["valid"][0]),
-                        "T_query": np.asarray(out["T_query"][0]).tolist(),
-                        "T_q2r": np.asarray(out["T_q2r"][0]).tolist(),
-                        "num_matches": int(np.sum(out["matches"].valid[0])),
-                        "num_inliers": int(out["num_inliers"][0]),
-                        "depth": config.depth, "matcher": config.matcher})
+        results.append(_pose_result(item, out, config))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(results[0] if not args.list else results, indent=2))
-    ok = sum(r["valid"] for r in results)
-    print(f"{ok}/{len(results)} poses valid; wrote {args.out}")
+    for line in _pose_report(results, bool(args.list)):
+        print(line)
+    print(f"wrote {args.out}")
     return 0
+
+
+def _pose_result(item: dict, out: dict, config) -> dict:
+    """The JSON record of one pair: ``valid``, ``status`` (a name of
+    :data:`~singref6d_jax.status.STATUS_NAMES`; ``"ok"`` exactly when valid), ``confidence``
+    in [0, 1] (0 when not valid), ``T_query`` (where not valid: a placeholder equal to
+    ``T_ref``, not an estimate), ``T_q2r``, match and inlier counts, the depth and matcher
+    used."""
+    from singref6d_jax.status import status_name
+
+    return {"query": item["query"], "ref": item["ref"],
+            "valid": bool(out["valid"][0]),
+            "status": status_name(np.asarray(out["status"])[0]),
+            "confidence": float(np.asarray(out["confidence"])[0]),
+            "T_query": np.asarray(out["T_query"][0]).tolist(),
+            "T_q2r": np.asarray(out["T_q2r"][0]).tolist(),
+            "num_matches": int(np.sum(out["matches"].valid[0])),
+            "num_inliers": int(out["num_inliers"][0]),
+            "depth": config.depth, "matcher": config.matcher}
+
+
+def _pose_report(results: list, many: bool) -> list:
+    """Printed lines: each pair's status (with its confidence when valid; for a failed pair
+    only why it failed), then for ``--list`` the valid count and the failures by status."""
+    from singref6d_jax.status import STATUS_NAMES
+
+    lines = []
+    for k, r in enumerate(results):
+        who = f"pair {k} ({r['query']})" if many else "pose"
+        if r["valid"]:
+            lines.append(f"{who}: ok, confidence {r['confidence']:.3f} "
+                         f"({r['num_inliers']} inliers of {r['num_matches']} matches)")
+        else:
+            lines.append(f"{who}: invalid: {r['status']} (no pose estimated; T_query is a "
+                         "placeholder)")
+    ok = sum(r["valid"] for r in results)
+    lines.append(f"{ok}/{len(results)} poses valid")
+    fails = {n: sum(r["status"] == n for r in results if not r["valid"])
+             for n in STATUS_NAMES[1:]}
+    if any(fails.values()):
+        lines.append("failures by status: " + ", ".join(f"{n} {c}" for n, c in fails.items()
+                                                         if c))
+    return lines
 
 
 def _cmd_depth(args) -> int:

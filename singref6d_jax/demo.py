@@ -16,8 +16,20 @@ from singref6d_jax.data.synthetic import OBJECT_KINDS, make_pair
 from singref6d_jax.geometry import rotation_error, translation_error
 from singref6d_jax.pipeline import PipelineConfig, infer
 from singref6d_jax.pose import RansacConfig
+from singref6d_jax.status import status_name
 
-__all__ = ["run_demo", "add_demo_args"]
+__all__ = ["run_demo", "add_demo_args", "STATUS_WHY"]
+
+# why a pair failed, in words (the codes of :mod:`singref6d_jax.status`)
+STATUS_WHY = {
+    "empty_mask": "the query or reference mask has no pixel",
+    "crop_outside_image": "the object crop holds no in-image pixel of the mask",
+    "no_depth_at_matches": "fewer than 3 matches have valid depth on both sides",
+    "too_few_matches": "fewer than 3 valid matches",
+    "no_consensus": "no pose hypothesis gathers enough inliers",
+    "degenerate_inliers": "the inliers lie on a line or a tiny patch",
+    "rejected_by_verification": "the dense check (masks, depth, free space) rejected the pose",
+}
 
 
 def add_demo_args(p):
@@ -57,7 +69,10 @@ def run_demo(out: str | Path = "outputs/demo", object: str = "box", axis: str = 
     and OpenCV SIFT inside the object masks (the paper's SIFT baseline). With converted
     weights (``depth_weights``, optionally ``scaler_ckpt``; ``loftr_weights``) the learned
     depth and/or depth-aware LoFTR replace them. The report says which was used. Returns
-    the dict written to ``result.json``.
+    the dict written to ``result.json``: ``valid``, ``status`` (a name of
+    :data:`~singref6d_jax.status.STATUS_NAMES`), ``confidence`` and, for a valid pose only,
+    the rotation / translation errors and ``T_query_est`` (``None`` for a failed pair:
+    its placeholder pose is not an estimate, so no error is reported or drawn).
     """
     from singref6d_jax.viz import pose_figure
 
@@ -94,32 +109,45 @@ def run_demo(out: str | Path = "outputs/demo", object: str = "box", axis: str = 
 
     T_est = np.asarray(res["T_query"][0])
     T_gt = pair.query.T_m2c
-    rot_err = float(np.rad2deg(rotation_error(T_est, T_gt)))
-    tra_err = float(translation_error(T_est, T_gt))
+    valid = bool(res["valid"][0])
+    status = status_name(np.asarray(res["status"])[0])
+    confidence = float(np.asarray(res["confidence"])[0])
+    # errors only for a real estimate: an invalid pair's T_query is a placeholder (= T_ref)
+    rot_err = float(np.rad2deg(rotation_error(T_est, T_gt))) if valid else None
+    tra_err = float(translation_error(T_est, T_gt)) if valid else None
     result = {
         "object": object, "axis": axis, "angle_deg": angle, "seed": seed,
         "depth": depth_used, "matcher": matcher_used,
-        "valid": bool(res["valid"][0]),
+        "valid": valid, "status": status, "confidence": confidence,
         "rotation_error_deg": rot_err, "translation_error_m": tra_err,
         "num_matches": int(np.sum(m.valid)), "num_inliers": int(res["num_inliers"][0]),
-        "T_query_est": T_est.tolist(), "T_query_gt": np.asarray(T_gt).tolist(),
+        "T_query_est": T_est.tolist() if valid else None,
+        "T_query_gt": np.asarray(T_gt).tolist(),
         "seconds": {k: round(v, 4) for k, v in t.items()},
         "device": jax.devices()[0].platform,
     }
     (out / "result.json").write_text(json.dumps(result, indent=2))
     depth_q = np.zeros(pair.query.depth.shape, np.float32)      # the crop's depth, pasted back
     _paste_crop_depth(depth_q, np.asarray(res["depth_query"][0]), np.asarray(res["box_query"][0]))
+    head = f"{object}, {angle:g} deg about {axis}: "
+    title = (head + f"rot err {rot_err:.2f} deg, trans err {tra_err * 1000:.1f} mm" if valid
+             else head + f"pose invalid ({status})")
     pose_figure(out / "demo.png", pair.query.rgb, pair.ref.rgb, m.kpts0, m.kpts1, m.valid,
-                np.asarray(res["inliers"][0]), pair.mesh.bounds, pair.query.K, T_gt, T_est,
-                depth_query=depth_q,
-                title=f"{object}, {angle:g} deg about {axis}: rot err {rot_err:.2f} deg, "
-                      f"trans err {tra_err * 1000:.1f} mm")
+                np.asarray(res["inliers"][0]), pair.mesh.bounds, pair.query.K, T_gt,
+                T_est if valid else None, depth_query=depth_q, title=title, status=status,
+                confidence=confidence)
     if verbose:
         print(f"SingRef6D-JAX demo ({object}, query rotated {angle:g} deg about {axis}; "
               f"depth: {depth_used}, matcher: {matcher_used}, device: {result['device']})")
         print(f"  matches {result['num_matches']}, inliers {result['num_inliers']}, "
-              f"valid {result['valid']}")
-        print(f"  rotation error {rot_err:.3f} deg, translation error {tra_err * 1000:.2f} mm")
+              f"valid {result['valid']}, status {status}")
+        if valid:
+            print(f"  confidence {confidence:.3f}; rotation error {rot_err:.3f} deg, "
+                  f"translation error {tra_err * 1000:.2f} mm")
+        else:
+            print(f"  pose estimation FAILED: {status} "
+                  f"({STATUS_WHY.get(status, 'see singref6d_jax.status')}); no pose, so no "
+                  "error to report")
         print("  seconds: " + ", ".join(f"{k} {v:.3f}" for k, v in t.items()))
         print(f"  wrote {out / 'result.json'} and {out / 'demo.png'}")
     return result

@@ -25,23 +25,30 @@ Per pair, the errors are :func:`singref6d_jax.metrics.pose.pose_errors` of the e
 ``T_query`` against the query's ground truth, VSD against the query's **test depth** (the
 dataset's ground-truth depth image; the rendered depth for synthetic pairs). A pair whose
 estimate is not valid (``valid=False``) is kept and scored as a failure (infinite errors,
-VSD 1). Nothing is skipped: ``counts`` reports pairs ``attempted`` / ``valid`` / ``failed``.
+VSD 1). Nothing is skipped: ``counts`` reports pairs ``attempted`` / ``valid`` / ``failed``,
+the failures by :mod:`~singref6d_jax.status` (``failures_by_status``, adding up to
+``failed``) and the **false-valid** poses: valid estimates whose rotation error (to the
+closest symmetric equivalent of the truth) exceeds :data:`FALSE_VALID_DEG` = 30 degrees.
 
 Outputs of :func:`run` (under ``out``):
 
 * ``{method}_{dataset}-test.csv`` — the BOP results format
   (``scene_id,im_id,obj_id,score,R,t,time``; ``R`` 9 row-major numbers, ``t`` in mm,
-  space separated; ``time`` in seconds). Only **valid** estimates are written: in the BOP
-  toolkit a target without an estimate counts as a failure, whereas a placeholder pose
-  would be scored as if it were an estimate. Several pairs may share one query image
-  (different references): BOP keeps the highest ``score`` per target.
+  space separated; ``time`` in seconds; ``score`` is the pipeline's ``confidence``). Only
+  **valid** estimates are written: in the BOP toolkit a target without an estimate counts
+  as a failure, whereas a placeholder pose would be scored as if it were an estimate.
+  Several pairs may share one query image (different references): BOP keeps the highest
+  ``score`` per target.
 * ``per_pair.csv`` / ``per_pair.jsonl`` — every attempted pair with its reference, the
-  query-reference geodesic distance and bin, ``valid``, score, time and all errors.
+  query-reference geodesic distance and bin, ``valid``, ``status``, ``confidence``
+  (= score), time, all errors and ``false_valid``.
 * ``summary.json`` / ``summary.md`` — the paper's table layout (Matcher, Depth, AR, VSD,
-  MSSD, MSPD, ADD in percent), the binned-by-viewpoint table, a per-object table and the
-  counts; ``recall_curves.png`` (recall vs threshold).
+  MSSD, MSPD, ADD in percent, plus pairs / valid / false valid), a "failures by status"
+  table, the binned-by-viewpoint table, a per-object table and the counts;
+  ``recall_curves.png`` (recall vs threshold).
 * preset ``viewpoint-gap``: also ``viewpoint_gap.{md,json,png}`` (AR and ADD per axis and
-  angle, and the median rotation error).
+  angle, the median rotation error, and false-valid counts and failures by status per
+  cell).
 * ``pairs.json`` — the pair list used (reload it with ``pair_list=``).
 """
 
@@ -61,7 +68,8 @@ import numpy as np
 from singref6d_jax.data.pairs import (BIN_LABELS, PairSet, build_pairs, load_pairs,
                                       save_pairs, viewpoint_bin)
 from singref6d_jax.metrics.pose import (ADD_THRESHOLD, EvalModel, pose_errors, recall,
-                                        rotation_error_rad, summarize, summarize_by)
+                                        rotation_error_rad, summarize)
+from singref6d_jax.status import OK, STATUS_NAMES, status_name
 
 __all__ = [
     "DATASETS", "PRESETS", "VIEWPOINT_GAP_ANGLES", "VIEWPOINT_GAP_AXES", "BOP_CSV_HEADER",
@@ -69,7 +77,8 @@ __all__ = [
     "synthetic_specs", "viewpoint_gap_specs", "save_specs", "load_specs", "render_spec",
     "open_pairs", "make_batches", "evaluate_pairs", "pipeline_from_args",
     "write_bop_csv", "read_bop_csv", "write_per_pair", "summary_table", "binned_table",
-    "grouped_table", "viewpoint_gap_table", "plot_recall_curves", "plot_viewpoint_gap",
+    "grouped_table", "viewpoint_gap_table", "failure_table", "summarize_records",
+    "summarize_records_by", "FALSE_VALID_DEG", "plot_recall_curves", "plot_viewpoint_gap",
     "run", "add_eval_args", "main",
 ]
 
@@ -78,6 +87,8 @@ PRESETS = ("viewpoint-gap",)
 VIEWPOINT_GAP_ANGLES = (15.0, 30.0, 45.0, 60.0, 75.0, 90.0, 120.0, 150.0)
 VIEWPOINT_GAP_AXES = ("x", "z")
 BOP_CSV_HEADER = ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
+FALSE_VALID_DEG = 30.0      # a valid pose farther than this from the truth is "false-valid"
+FAILURE_STATUSES = STATUS_NAMES[1:]
 DEPTH_LABELS = {"oracle": "Manual (GT)", "learned": "Ours"}
 MATCHER_LABELS = {"sift": "SIFT", "loftr": "Ours (depth-aware LoFTR)"}
 _SPECS_FORMAT = "singref6d-synthetic-pairs"
@@ -604,8 +615,29 @@ def make_batches(samples: Iterable[EvalSample], batch_size: int
 
 
 # ========================================================================= evaluation
+def _sym_rotation_error(T_est, T_gt, model: EvalModel) -> float:
+    """Geodesic rotation error (radians) to the closest symmetric equivalent of ``T_gt``
+    (``min_S angle(R_est, R_gt R_S)`` over the model's symmetries; the plain error for an
+    asymmetric object)."""
+    Re = np.asarray(T_est, np.float64)[:3, :3]
+    Rg = np.asarray(T_gt, np.float64)[:3, :3]
+    if model.syms is None:
+        return rotation_error_rad(Re, Rg)
+    Rs = np.asarray(model.syms[0], np.float64).reshape(-1, 3, 3)
+    M = np.einsum("ji,sjk->sik", Re, np.einsum("ij,sjk->sik", Rg, Rs))   # R_est^T R_gt R_S
+    w = np.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]], -1)
+    ang = np.arctan2(np.linalg.norm(w, axis=-1), np.trace(M, axis1=1, axis2=2) - 1.0)
+    return float(ang.min())
+
+
 def _record(s: EvalSample, out: Mapping, i: int, model: EvalModel, dt: float) -> dict:
     valid = bool(np.asarray(out["valid"])[i])
+    code = int(np.asarray(out["status"])[i])
+    status = status_name(code)
+    if valid != (code == OK):
+        raise ValueError(f"infer output: pair {s.index} has valid={valid} but status "
+                         f"{status!r}, expected status 'ok' exactly for valid poses")
+    confidence = float(np.asarray(out["confidence"])[i]) if valid else 0.0
     T_est = np.asarray(out["T_query"], np.float64)[i]
     n_inl = int(np.asarray(out["num_inliers"])[i])
     n_m = int(np.asarray(out["matches"].valid)[i].sum())
@@ -614,10 +646,12 @@ def _record(s: EvalSample, out: Mapping, i: int, model: EvalModel, dt: float) ->
            "ref_scene_id": s.ref_key[0], "ref_im_id": s.ref_key[1], "ref_gt_id": s.ref_key[2],
            "geodesic_rad": s.geodesic, "bin": s.bin, **{f"tag_{k}": v for k, v in
                                                        s.tags.items()},
-           "valid": valid, "num_matches": n_m, "num_inliers": n_inl,
-           "score": (n_inl / max(n_m, 1)) if valid else 0.0, "time_s": dt,
+           "valid": valid, "status": status, "confidence": confidence,
+           "num_matches": n_m, "num_inliers": n_inl, "score": confidence, "time_s": dt,
            "T_est": T_est.tolist(), "T_gt": np.asarray(s.T_gt, np.float64).tolist()}
     rec.update(err)
+    rec["re_sym"] = _sym_rotation_error(T_est, s.T_gt, model) if valid else math.inf
+    rec["false_valid"] = bool(valid and math.degrees(rec["re_sym"]) > FALSE_VALID_DEG)
     return rec
 
 
@@ -637,9 +671,13 @@ def evaluate_pairs(pairs, config, params=None, *, batch_size: int = 4, seed: int
         (same signature), e.g. to wrap it.
     Returns:
       ``(records, counts)``: one dict per attempted pair (identity, reference, geodesic,
-      bin, valid, score, timing, ``T_est``/``T_gt`` and every
-      :func:`~singref6d_jax.metrics.pose.pose_errors` field) in pair order, and
-      ``counts = {attempted, valid, failed, batches, warmup_calls}``. The first batch of
+      bin, valid, ``status`` (a :data:`~singref6d_jax.status.STATUS_NAMES` name),
+      ``confidence`` (= ``score``, 0 when not valid), timing, ``T_est``/``T_gt``, every
+      :func:`~singref6d_jax.metrics.pose.pose_errors` field, ``re_sym`` (rotation error to
+      the closest symmetric equivalent, radians) and ``false_valid`` (valid but ``re_sym``
+      above :data:`FALSE_VALID_DEG`)) in pair order, and ``counts = {attempted, valid,
+      failed, false_valid, failures_by_status {status name: pairs}, batches,
+      warmup_calls}`` (the failures by status add up to ``failed``). The first batch of
       each new image shape is run once untimed (jit compilation) before the timed call, so
       ``time_s`` (batch wall time / real pairs in it) is steady-state.
     """
@@ -653,7 +691,9 @@ def evaluate_pairs(pairs, config, params=None, *, batch_size: int = 4, seed: int
     infer_fn = infer if infer_fn is None else infer_fn
     root_key = jax.random.PRNGKey(int(seed))
     records: list[dict] = []
-    counts = {"attempted": 0, "valid": 0, "failed": 0, "batches": 0, "warmup_calls": 0}
+    counts = {"attempted": 0, "valid": 0, "failed": 0, "false_valid": 0,
+              "failures_by_status": {n: 0 for n in FAILURE_STATUSES}, "batches": 0,
+              "warmup_calls": 0}
     seen_shapes = set()
     bar = tqdm(total=len(pairs), desc=desc, unit="pair", disable=not progress)
     try:
@@ -674,6 +714,9 @@ def evaluate_pairs(pairs, config, params=None, *, batch_size: int = 4, seed: int
                 records.append(rec)
                 counts["attempted"] += 1
                 counts["valid" if rec["valid"] else "failed"] += 1
+                counts["false_valid"] += rec["false_valid"]
+                if not rec["valid"]:
+                    counts["failures_by_status"][rec["status"]] += 1
             bar.update(len(samples))
             bar.set_postfix(valid=counts["valid"], failed=counts["failed"])
     finally:
@@ -747,8 +790,10 @@ def _fmt(x: float) -> str:
 def write_bop_csv(path: str, records: Sequence[Mapping]) -> int:
     """Write the **valid** estimates in the BOP results format; returns rows written.
 
-    Header ``scene_id,im_id,obj_id,score,R,t,time``; ``R``: 9 numbers row-major, ``t``:
-    3 numbers in millimetres, space separated; ``time`` in seconds.
+    Header ``scene_id,im_id,obj_id,score,R,t,time``; ``score``: the pipeline's
+    ``confidence`` in [0, 1] (BOP keeps the highest-scoring estimate per target); ``R``:
+    9 numbers row-major, ``t``: 3 numbers in millimetres, space separated; ``time`` in
+    seconds.
     """
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     n = 0
@@ -819,12 +864,14 @@ def _jsonable(x):
 _PAIR_COLUMNS = ("pair", "scene_id", "im_id", "obj_id", "ref_scene_id", "ref_im_id",
                  "ref_gt_id", "geodesic_deg", "bin", "valid", "score", "num_matches",
                  "num_inliers", "time_s", "re_deg", "te_mm", "vsd_mean", "mssd_mm",
-                 "mspd_px", "mspd_640_px", "add_mm", "adds_mm", "add_0.1d_mm", "diameter_mm")
+                 "mspd_px", "mspd_640_px", "add_mm", "adds_mm", "add_0.1d_mm", "diameter_mm",
+                 "status", "confidence", "re_sym_deg", "false_valid")
 
 
 def write_per_pair(out_dir: str, records: Sequence[Mapping]) -> tuple[str, str]:
     """``per_pair.csv`` (one row per attempted pair, failures included, errors in mm/deg,
-    ``inf`` for failures) and ``per_pair.jsonl`` (full records; non-finite -> null)."""
+    ``inf`` for failures; then ``status``, ``confidence``, ``re_sym_deg`` and
+    ``false_valid``) and ``per_pair.jsonl`` (full records; non-finite -> null)."""
     p_csv = os.path.join(out_dir, "per_pair.csv")
     p_js = os.path.join(out_dir, "per_pair.jsonl")
     tags = sorted({k for r in records for k in r if k.startswith("tag_")})
@@ -839,7 +886,9 @@ def write_per_pair(out_dir: str, records: Sequence[Mapping]) -> tuple[str, str]:
                         r["num_inliers"], _fmt(r["time_s"]), _fmt(math.degrees(r["re"])),
                         mm(r["te"]), _fmt(float(np.mean(r["vsd"]))), mm(r["mssd"]),
                         _fmt(r["mspd"]), _fmt(r["mspd_640"]), mm(r["add"]), mm(r["adds"]),
-                        mm(r["add_0.1d"]), mm(r["diameter"])] + [r.get(t, "") for t in tags])
+                        mm(r["add_0.1d"]), mm(r["diameter"]), r["status"],
+                        _fmt(r["confidence"]), _fmt(math.degrees(r["re_sym"])),
+                        int(r["false_valid"])] + [r.get(t, "") for t in tags])
     with open(p_js, "w") as f:
         for r in records:
             f.write(json.dumps(_jsonable(r)) + "\n")
@@ -858,51 +907,101 @@ def _metric_cells(s: Mapping) -> list[str]:
             _pct(s["add_0.1d"])]
 
 
+def summarize_records(records: Sequence[Mapping]) -> dict:
+    """:func:`~singref6d_jax.metrics.pose.summarize` plus the status counts of
+    :func:`evaluate_pairs` records: ``false_valid`` (valid poses whose rotation error to the
+    closest symmetric equivalent exceeds :data:`FALSE_VALID_DEG`), ``failed`` and
+    ``failures_by_status`` (``{status name: pairs}`` over every failure code, adding up to
+    ``failed``)."""
+    out = summarize(records)
+    fails = {n: 0 for n in FAILURE_STATUSES}
+    for r in records:
+        if not r.get("valid", True):
+            st = r.get("status", "unknown")
+            fails[st] = fails.get(st, 0) + 1
+    out["false_valid"] = int(sum(bool(r.get("false_valid", False)) for r in records))
+    out["failed"] = out["count"] - out["valid_count"]
+    out["failures_by_status"] = fails
+    return out
+
+
+def summarize_records_by(records: Sequence[Mapping], groups: Sequence) -> dict:
+    """:func:`summarize_records` per group label, in first-appearance order."""
+    if len(groups) != len(records):
+        raise ValueError(f"groups: got {len(groups)} labels, expected one per record "
+                         f"({len(records)})")
+    by: dict = {}
+    for r, g in zip(records, groups):
+        by.setdefault(g, []).append(r)
+    return {g: summarize_records(rs) for g, rs in by.items()}
+
+
 def summary_table(rows: Sequence[tuple[str, str, Mapping]]) -> str:
     """Markdown table in the paper's layout (Tables 2-3): one row per ``(matcher,
     depth, summary)``; AR, VSD, MSSD, MSPD and ADD(S)-0.1d recalls in percent, plus the
-    pair counts."""
-    lines = ["| Matcher | Depth | AR | VSD | MSSD | MSPD | ADD | pairs | valid |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    pair counts: pairs, valid, and false valid (valid with a rotation error above
+    :data:`FALSE_VALID_DEG`; ``-`` when the summary does not count them)."""
+    lines = ["| Matcher | Depth | AR | VSD | MSSD | MSPD | ADD | pairs | valid | false valid |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for matcher, depth, s in rows:
         lines.append("| " + " | ".join([MATCHER_LABELS.get(matcher, matcher),
                                          DEPTH_LABELS.get(depth, depth)] + _metric_cells(s)
-                                        + [str(s["count"]), str(s["valid_count"])]) + " |")
+                                        + [str(s["count"]), str(s["valid_count"]),
+                                           str(s.get("false_valid", "-"))]) + " |")
     return "\n".join(lines)
 
 
 def grouped_table(by: Mapping, label: str, order: Sequence | None = None,
                   names: Mapping | None = None) -> str:
-    """Markdown table of :func:`summarize_by` output: one row per group."""
-    lines = [f"| {label} | pairs | valid | AR | VSD | MSSD | MSPD | ADD |",
-             "|---|---|---|---|---|---|---|---|"]
+    """Markdown table of :func:`summarize_records_by` (or ``summarize_by``) output: one row
+    per group, with the false-valid count last (``-`` when not counted)."""
+    lines = [f"| {label} | pairs | valid | AR | VSD | MSSD | MSPD | ADD | false valid |",
+             "|---|---|---|---|---|---|---|---|---|"]
     keys = list(order) if order is not None else list(by)
     for g in keys:
         s = by.get(g)
         name = (names or {}).get(g, str(g))
         if s is None:
-            lines.append(f"| {name} | 0 | 0 | - | - | - | - | - |")
+            lines.append(f"| {name} | 0 | 0 | - | - | - | - | - | 0 |")
             continue
         lines.append("| " + " | ".join([name, str(s["count"]), str(s["valid_count"])]
-                                        + _metric_cells(s)) + " |")
+                                        + _metric_cells(s)
+                                        + [str(s.get("false_valid", "-"))]) + " |")
+    return "\n".join(lines)
+
+
+def failure_table(counts: Mapping) -> str:
+    """Markdown "failures by status" table from ``counts`` (or a summary) with
+    ``failures_by_status``: one row per failure code (zeros included), then the total of
+    failed pairs and the false-valid poses (valid, rotation error > :data:`FALSE_VALID_DEG`)."""
+    fails = dict(counts["failures_by_status"])
+    lines = ["| Status | pairs |", "|---|---|"]
+    lines += [f"| {n} | {c} |" for n, c in fails.items()]
+    lines += [f"| **failed (total)** | {sum(fails.values())} |",
+              f"| false valid (valid, rotation error > {FALSE_VALID_DEG:g}°) | "
+              f"{counts.get('false_valid', 0)} |"]
     return "\n".join(lines)
 
 
 def binned_table(records: Sequence[Mapping]) -> tuple[dict, str]:
     """Summary per viewpoint bin ([0, pi/4), [pi/4, pi/2), [pi/2, 3pi/4), [3pi/4, pi]):
     ``({bin label: summary}, markdown)``; empty bins are listed with 0 pairs."""
-    by = summarize_by(records, [r["bin"] for r in records]) if records else {}
+    by = summarize_records_by(records, [r["bin"] for r in records]) if records else {}
     md = grouped_table(by, "Bin", order=range(4), names=dict(enumerate(BIN_LABELS)))
     return {BIN_LABELS[b]: by[b] for b in range(4) if b in by}, md
 
 
 def viewpoint_gap_table(records: Sequence[Mapping]) -> tuple[dict, str]:
-    """The appendix table: rows = axis, columns = angle, cells AR and ADD (percent).
+    """The appendix table: rows = axis, columns = angle, cells AR and ADD (percent); then
+    the median rotation error with valid/pairs, and the false-valid poses per cell (valid
+    but rotation error > :data:`FALSE_VALID_DEG`) with the failures by status.
 
     Returns ``(doc, markdown)``; ``doc = {"angles": [...], "axes": [...], "cells":
-    {axis: {angle: summary}}}`` (each summary also has ``re_deg_median``)."""
+    {axis: {angle: summary}}, "false_valid": n, "failures_by_status": {...}}`` (each cell
+    summary is :func:`summarize_records`'s: ``re_deg_median``, ``false_valid``,
+    ``failures_by_status``, ...)."""
     keys = [(r["tag_axis"], float(r["tag_angle_deg"])) for r in records]
-    by = summarize_by(records, keys) if records else {}
+    by = summarize_records_by(records, keys) if records else {}
     axes = list(OrderedDict.fromkeys(k[0] for k in keys))
     angles = sorted({k[1] for k in keys})
     cells = {ax: {a: by[(ax, a)] for a in angles if (ax, a) in by} for ax in axes}
@@ -927,8 +1026,26 @@ def viewpoint_gap_table(records: Sequence[Mapping]) -> tuple[dict, str]:
                 med = "-" if s["re_deg_median"] is None else f"{s['re_deg_median']:.1f}"
                 row.append(f"{med} ({s['valid_count']}/{s['count']})")
         lines.append("| " + " | ".join(row) + " |")
+    total = summarize_records(records)
+    lines += ["", f"False-valid poses (valid, rotation error > {FALSE_VALID_DEG:g}°) / valid, "
+              f"and failures by status (overall: {total['false_valid']} false valid of "
+              f"{total['valid_count']} valid, {total['failed']} failed of {total['count']}):",
+              "", "| Axis \\ alpha | " + " | ".join(f"{a:g}°" for a in angles) + " |",
+              "|---|" + "---|" * len(angles)]
+    for ax in axes:
+        row = [ax.upper()]
+        for a in angles:
+            s = cells[ax].get(a)
+            if s is None:
+                row.append("-")
+            else:
+                f = ", ".join(f"{n} {c}" for n, c in s["failures_by_status"].items() if c)
+                row.append(f"{s['false_valid']}/{s['valid_count']}" + (f"; {f}" if f else ""))
+        lines.append("| " + " | ".join(row) + " |")
     doc = {"angles": angles, "axes": axes,
-           "cells": {ax: {f"{a:g}": c for a, c in cs.items()} for ax, cs in cells.items()}}
+           "cells": {ax: {f"{a:g}": c for a, c in cs.items()} for ax, cs in cells.items()},
+           "false_valid": total["false_valid"],
+           "failures_by_status": total["failures_by_status"]}
     return doc, "\n".join(lines)
 
 
@@ -981,28 +1098,38 @@ def plot_recall_curves(records: Sequence[Mapping], path: str, title: str = "") -
 
 
 def plot_viewpoint_gap(doc: Mapping, path: str, title: str = "") -> str:
-    """AR, ADD(S)-0.1d (percent) and median rotation error (deg) vs the query-reference
-    angle, one line per axis. Writes a PNG."""
+    """AR, ADD(S)-0.1d (percent), median rotation error (deg, valid estimates) and the
+    valid / false-valid rates (percent of pairs; false valid = valid with a rotation error
+    above :data:`FALSE_VALID_DEG`) vs the query-reference angle, one line per axis. Failed
+    pairs have no error to plot: they lower the valid rate. Writes a PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axs = plt.subplots(1, 3, figsize=(13, 3.6))
-    for ax_name, cells in doc["cells"].items():
-        a = sorted(float(k) for k in cells)
+    fig, axs = plt.subplots(1, 4, figsize=(17, 3.6))
+    for k, (ax_name, cells) in enumerate(doc["cells"].items()):
+        a = sorted(float(v) for v in cells)
         s = [cells[f"{v:g}"] for v in a]
-        axs[0].plot(a, [100 * x["ar"] for x in s], "o-", label=ax_name.upper())
-        axs[1].plot(a, [100 * x["add_0.1d"] for x in s], "o-", label=ax_name.upper())
+        c = f"C{k}"
+        axs[0].plot(a, [100 * x["ar"] for x in s], "o-", color=c, label=ax_name.upper())
+        axs[1].plot(a, [100 * x["add_0.1d"] for x in s], "o-", color=c, label=ax_name.upper())
         axs[2].plot(a, [np.nan if x["re_deg_median"] is None else x["re_deg_median"]
-                        for x in s], "o-", label=ax_name.upper())
-    for ax, yl in zip(axs, ("AR (%)", "ADD(S)-0.1d (%)", "median rotation error (deg)")):
+                        for x in s], "o-", color=c, label=ax_name.upper())
+        axs[3].plot(a, [100 * x["valid_count"] / max(x["count"], 1) for x in s], "o-",
+                    color=c, label=f"{ax_name.upper()} valid")
+        axs[3].plot(a, [100 * x.get("false_valid", 0) / max(x["count"], 1) for x in s], "x--",
+                    color=c, label=f"{ax_name.upper()} false valid")
+    for ax, yl in zip(axs, ("AR (%)", "ADD(S)-0.1d (%)", "median rotation error (deg)",
+                            "pairs (%)")):
         ax.set_xlabel("query-reference rotation (deg)")
         ax.set_ylabel(yl)
         ax.grid(alpha=0.3)
-        ax.legend(title="axis")
-    axs[0].set_ylim(0, 102)
-    axs[1].set_ylim(0, 102)
+        ax.legend(title="axis", fontsize=7)
+    axs[3].set_title(f"valid / false valid (> {FALSE_VALID_DEG:g}° rotation error)",
+                     fontsize=9)
+    for ax in (axs[0], axs[1], axs[3]):
+        ax.set_ylim(0, 102)
     if title:
         fig.suptitle(title)
     fig.tight_layout()
@@ -1043,9 +1170,9 @@ def run(dataset: str = "synthetic", *, root: str | None = None, out: str = "outp
                                      desc=f"{dataset} {config.matcher}/{config.depth}")
     wall = time.perf_counter() - t0
     counts["not_evaluated"] = len(pairs) - counts["attempted"]
-    overall = summarize(records)
+    overall = summarize_records(records)
     by_bin, md_bin = binned_table(records)
-    by_obj = summarize_by(records, [r["obj_id"] for r in records]) if records else {}
+    by_obj = summarize_records_by(records, [r["obj_id"] for r in records]) if records else {}
     files["bop_csv"] = os.path.join(out, f"{_method_name(config)}_{dataset}-test.csv")
     n_csv = write_bop_csv(files["bop_csv"], records)
     files["per_pair_csv"], files["per_pair_jsonl"] = write_per_pair(out, records)
@@ -1069,10 +1196,13 @@ def run(dataset: str = "synthetic", *, root: str | None = None, out: str = "outp
     if dataset == "synthetic":
         doc["image_hw"] = list(pairs.hw)
     md = [f"# Evaluation: {dataset}" + (f" (preset {preset})" if preset else ""), "",
-          f"Pairs attempted {counts['attempted']}, valid {counts['valid']}, failed "
-          f"{counts['failed']} (failures count as incorrect); BOP CSV rows (valid only) "
-          f"{n_csv}. Seed {seed}. Recalls in percent; ADD = ADD(S)-0.1d.", "",
+          f"Pairs attempted {counts['attempted']}, valid {counts['valid']} (false valid: "
+          f"{counts['false_valid']}, rotation error > {FALSE_VALID_DEG:g}°), failed "
+          f"{counts['failed']} (failures count as incorrect); BOP CSV rows (valid only; "
+          f"score = confidence) {n_csv}. Seed {seed}. Recalls in percent; "
+          "ADD = ADD(S)-0.1d.", "",
           summary_table([(config.matcher, config.depth, overall)]), "",
+          "## Failures by status", "", failure_table(counts), "",
           "## By query-reference viewpoint (geodesic distance)", "", md_bin, "",
           "## By object", "", grouped_table(by_obj, "Object"), ""]
     if preset == "viewpoint-gap":

@@ -14,8 +14,8 @@ import matplotlib
 import numpy as np
 from matplotlib.figure import Figure
 
-__all__ = ["box_corners", "project_box", "show_depth", "draw_matches", "pose_figure",
-           "save_depth_png"]
+__all__ = ["box_corners", "project_box", "show_depth", "draw_matches", "mark_invalid",
+           "pose_figure", "save_depth_png"]
 
 # edges of the 8 corners produced by box_corners (binary order x, y, z)
 _EDGES = [(0, 1), (0, 2), (1, 3), (2, 3), (4, 5), (4, 6), (5, 7), (6, 7),
@@ -54,8 +54,7 @@ def show_depth(ax, depth, title="depth", vmin=None, vmax=None, cmap="turbo"):
         vmin = float(d[valid].min()) if valid.any() else 0.0
     if vmax is None:
         vmax = float(d[valid].max()) if valid.any() else 1.0
-    cm = matplotlib.colormaps[cmap].copy()
-    cm.set_bad("black")
+    cm = matplotlib.colormaps[cmap].with_extremes(bad="black")
     im = ax.imshow(np.where(valid, d, np.nan), cmap=cm, vmin=vmin, vmax=vmax)
     cb = ax.figure.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
     cb.set_label("metres")
@@ -95,20 +94,44 @@ def draw_matches(ax, img0, img1, kpts0, kpts1, valid, inliers=None, max_lines=30
     ax.axis("off")
 
 
+def mark_invalid(ax, status: str, where: str = "upper left"):
+    """Label ``ax`` with ``"invalid: <status>"`` (a red box) for a pair with no pose: its
+    placeholder pose is never drawn and no error is shown."""
+    x, ha = (0.02, "left") if "left" in where else (0.98, "right")
+    y, va = (0.98, "top") if "upper" in where else (0.02, "bottom")
+    ax.text(x, y, f"invalid: {status}\n(no pose estimated)", transform=ax.transAxes,
+            ha=ha, va=va, color="white", fontsize=9, fontweight="bold",
+            bbox=dict(facecolor="red", alpha=0.8, edgecolor="none", pad=3))
+
+
 def pose_figure(path, query_rgb, ref_rgb, kpts0, kpts1, valid, inliers, bounds, K_query,
-                T_gt, T_est, depth_query=None, title=None):
+                T_gt, T_est, depth_query=None, title=None, *, status: str = "ok",
+                confidence=None):
     """The demo figure: matches (top), query with ground-truth (green) vs estimated
-    (magenta) projected 3-D boxes, and optionally the query depth map. Saved to ``path``."""
+    (magenta) projected 3-D boxes, and optionally the query depth map. Saved to ``path``.
+
+    ``status`` is the pair's :mod:`singref6d_jax.status` name: for anything but ``"ok"``
+    (or ``T_est=None``) no estimated box is drawn and the query panel is labelled
+    ``"invalid: <status>"`` (:func:`mark_invalid`); ``T_gt`` may be ``None`` (no ground
+    truth to draw). ``confidence`` (optional, in [0, 1]) is shown for a valid pose.
+    """
+    ok = status == "ok" and T_est is not None
     ncols = 3 if depth_query is not None else 2
     fig = Figure(figsize=(5 * ncols, 8))
     ax0 = fig.add_subplot(2, 1, 1)
     draw_matches(ax0, query_rgb, ref_rgb, kpts0, kpts1, valid, inliers)
     ax1 = fig.add_subplot(2, ncols, ncols + 1)
     ax1.imshow(np.asarray(query_rgb))
-    project_box(ax1, bounds, T_gt, K_query, color="lime", label="ground truth")
-    project_box(ax1, bounds, T_est, K_query, color="magenta", label="estimate", lw=1.0)
-    ax1.legend(loc="lower right", fontsize=8)
-    ax1.set_title("query: projected 3-D boxes")
+    if T_gt is not None:
+        project_box(ax1, bounds, T_gt, K_query, color="lime", label="ground truth")
+    if ok:
+        project_box(ax1, bounds, T_est, K_query, color="magenta", label="estimate", lw=1.0)
+    else:
+        mark_invalid(ax1, status if status != "ok" else "no estimate")
+    if ax1.get_legend_handles_labels()[0]:
+        ax1.legend(loc="lower right", fontsize=8)
+    conf = f", confidence {float(confidence):.2f}" if ok and confidence is not None else ""
+    ax1.set_title("query: projected 3-D boxes" + conf)
     ax1.axis("off")
     ax2 = fig.add_subplot(2, ncols, ncols + 2)
     ax2.imshow(np.asarray(ref_rgb))
@@ -121,3 +144,4 @@ def pose_figure(path, query_rgb, ref_rgb, kpts0, kpts1, valid, inliers, bounds, 
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=90)
+    return fig

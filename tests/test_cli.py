@@ -1,4 +1,5 @@
 import json
+import re
 import subprocess
 import sys
 
@@ -6,8 +7,10 @@ import cv2
 import numpy as np
 import pytest
 
+from singref6d_jax import cli
 from singref6d_jax.data.synthetic import make_pair
 from singref6d_jax.geometry import rotation_error
+from singref6d_jax.status import STATUS_NAMES
 
 
 def _write_pair(d, pair, name):
@@ -49,6 +52,8 @@ def test_pose_single_and_list(files):
     assert r.returncode == 0, r.stderr
     res = json.loads(out.read_text())
     assert res["valid"] and res["depth"] == "oracle" and res["matcher"] == "sift"
+    assert res["status"] == "ok" and 0.0 < res["confidence"] <= 1.0
+    assert "pose: ok, confidence" in r.stdout
     err = np.rad2deg(float(rotation_error(np.asarray(res["T_query"], np.float32), pairs[0].query.T_m2c)))
     assert err < 2.0
     lst = d / "pairs.jsonl"
@@ -57,7 +62,97 @@ def test_pose_single_and_list(files):
     assert r.returncode == 0, r.stderr
     many = json.loads((d / "many.json").read_text())
     assert len(many) == 2 and all(m["valid"] for m in many)
-    assert "2/2 poses valid" in r.stdout
+    assert all(m["status"] == "ok" and 0.0 < m["confidence"] <= 1.0 for m in many)
+    assert "2/2 poses valid" in r.stdout and "failures by status" not in r.stdout
+
+
+_ERROR_NUMBER = re.compile(r"(error|err)\W*[-+]?\d|\d\s*(deg|°|mm)\b", re.I)
+
+
+def test_pose_invalid_pair_reports_status_not_errors(files):
+    d, _, fs = files
+    bad = dict(fs[1])
+    bad["query_mask"] = str(d / "empty_mask.png")          # no object pixel: cannot be solved
+    cv2.imwrite(bad["query_mask"], np.zeros((240, 320), np.uint8))
+    lst = d / "mixed.json"
+    lst.write_text(json.dumps([fs[0], bad]))
+    r = _run("pose", "--list", str(lst), "--out", str(d / "mixed_out.json"))
+    assert r.returncode == 0, r.stderr
+    res = json.loads((d / "mixed_out.json").read_text())
+    assert [x["valid"] for x in res] == [True, False]
+    assert res[0]["status"] == "ok"
+    st = res[1]["status"]
+    assert st in STATUS_NAMES[1:] and res[1]["confidence"] == 0.0
+    assert f"pair 1 ({bad['query']}): invalid: {st}" in r.stdout
+    assert "1/2 poses valid" in r.stdout and f"failures by status: {st} 1" in r.stdout
+    assert not _ERROR_NUMBER.search(r.stdout), r.stdout
+    # a single invalid pair: the status is printed, no error numbers
+    r = _run("pose", "--query", bad["query"], "--ref", bad["ref"], "--query-mask",
+             bad["query_mask"], "--ref-mask", bad["ref_mask"], "--camera", bad["camera"],
+             "--query-depth", bad["query_depth"], "--ref-depth", bad["ref_depth"], "--out",
+             str(d / "one_bad.json"))
+    assert r.returncode == 0, r.stderr
+    one = json.loads((d / "one_bad.json").read_text())
+    assert one["valid"] is False and one["status"] == st and one["confidence"] == 0.0
+    assert f"pose: invalid: {st}" in r.stdout and "0/1 poses valid" in r.stdout
+    assert not _ERROR_NUMBER.search(r.stdout), r.stdout
+
+
+def _camera_with(base, field, fn):
+    cam = json.loads(open(base).read())
+    a = np.asarray(cam[field], np.float64)
+    fn(a)
+    cam[field] = a.tolist()
+    return cam
+
+
+def _set(i, v):
+    def f(a):
+        a[i] = v
+    return f
+
+
+def _mul(sl, v):
+    def f(a):
+        a[sl] *= v
+    return f
+
+
+@pytest.mark.parametrize("field, fn, msg", [
+    ("T_ref", _mul((slice(0, 3), slice(0, 3)), 2.0),
+     r"got a rotation block that is not orthonormal \(max \|R\^T R - I\| = 3"),
+    ("T_ref", _mul((slice(0, 3), 2), -1.0), r"got a reflection \(det\(R\) = -1"),
+    ("T_ref", _set(3, 1.0), r"got bottom row \[1, 1, 1, 1\], expected \[0, 0, 0, 1\]"),
+    ("T_ref", _set((0, 1), np.nan), r"got a non-finite entry"),
+    ("K_query", _set((0, 0), -500.0), r"got fx = K\[0, 0\] = -500, expected a positive"),
+    ("K_ref", _set((1, 1), -480.0), r"got fy = K\[1, 1\] = -480, expected a positive"),
+    ("K_query", _set((2, 0), 0.5), r"got last row \[0\.5, 0, 1\], expected \[0, 0, 1\]"),
+    ("K_ref", _set((0, 2), np.inf), r"got a non-finite entry"),
+])
+def test_camera_reader_rejects_non_rigid_inputs(files, field, fn, msg):
+    d, _, fs = files
+    path = d / f"bad_{field}.json"
+    path.write_text(json.dumps(_camera_with(fs[0]["camera"], field, fn)))   # NaN/inf as JSON
+    with pytest.raises(ValueError, match=re.escape(f"{path}: field {field}") + ": " + msg):
+        cli._read_camera(path)
+
+
+def test_camera_reader_error_through_main(files, capsys, monkeypatch):
+    d, _, fs = files
+    f = fs[0]
+    path = d / "reflected.json"
+    path.write_text(json.dumps(_camera_with(f["camera"], "T_ref",
+                                            _mul((slice(0, 3), 0), -1.0))))
+    monkeypatch.setattr(cli, "_enable_compilation_cache", lambda: None)
+    rc = cli.main(["pose", "--query", f["query"], "--ref", f["ref"], "--query-mask",
+                   f["query_mask"], "--ref-mask", f["ref_mask"], "--camera", str(path),
+                   "--query-depth", f["query_depth"], "--ref-depth", f["ref_depth"],
+                   "--out", str(d / "never.json")])
+    err = capsys.readouterr().err
+    assert rc == 2 and f"{path}: field T_ref: got a reflection" in err
+    assert not (d / "never.json").exists()
+    ok = cli._read_camera(f["camera"])                      # the valid file passes unchanged
+    assert ok["T_ref"].dtype == np.float32 and ok["K_query"].shape == (3, 3)
 
 
 def test_match_sift_writes_npz_and_png(files):

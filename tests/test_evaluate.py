@@ -17,6 +17,7 @@ from singref6d_jax.data import synthetic as synth
 from singref6d_jax.data.base import DatasetError
 from singref6d_jax.data.pairs import load_pairs
 from singref6d_jax.pipeline import PipelineConfig, infer
+from singref6d_jax.status import NO_CONSENSUS, OK, STATUS_NAMES
 
 HW = (160, 208)
 BATCH = 3
@@ -59,7 +60,11 @@ def test_synthetic_end_to_end_csv_summary_bins_and_failures(tmp_path):
             v[fail_idx] = False
             T = np.array(out["T_query"])
             T[fail_idx] = batch["T_ref"][fail_idx]
-            out["valid"], out["T_query"] = v, T
+            st = np.array(out["status"])
+            st[fail_idx] = NO_CONSENSUS
+            conf = np.array(out["confidence"])
+            conf[fail_idx] = 0.0
+            out["valid"], out["T_query"], out["status"], out["confidence"] = v, T, st, conf
         calls.append((batch, out))
         return out
 
@@ -74,12 +79,25 @@ def test_synthetic_end_to_end_csv_summary_bins_and_failures(tmp_path):
                             np.asarray(timed[1][1]["T_query"])[:1]])
     est_valid = np.concatenate([np.asarray(timed[0][1]["valid"]),
                                 np.asarray(timed[1][1]["valid"])[:1]])
+    est_status = np.concatenate([np.asarray(timed[0][1]["status"]),
+                                 np.asarray(timed[1][1]["status"])[:1]])
+    est_conf = np.concatenate([np.asarray(timed[0][1]["confidence"]),
+                               np.asarray(timed[1][1]["confidence"])[:1]])
     assert not est_valid[fail_idx]
+    assert ((est_status == OK) == est_valid).all()
 
     c = doc["counts"]
     assert c["attempted"] == 4 and c["valid"] + c["failed"] == 4
     assert c["failed"] == int((~est_valid).sum()) >= 1
     assert doc["overall"]["count"] == 4 and doc["overall"]["valid_count"] == c["valid"]
+    # --- failures by status: every failure code listed, adding up to the failed pairs
+    fbs = c["failures_by_status"]
+    assert list(fbs) == list(STATUS_NAMES[1:]) and sum(fbs.values()) == c["failed"]
+    for name in STATUS_NAMES[1:]:
+        assert fbs[name] == sum(STATUS_NAMES[k] == name for k in est_status)
+    assert fbs["no_consensus"] >= 1
+    assert doc["overall"]["failures_by_status"] == fbs and doc["overall"]["failed"] == c["failed"]
+    assert sum(sum(b["failures_by_status"].values()) for b in doc["by_bin"].values()) == c["failed"]
 
     # --- BOP CSV: header, valid estimates only, R / t (mm) equal infer's output
     rows = _csv_rows(doc["files"]["bop_csv"])
@@ -98,6 +116,7 @@ def test_synthetic_end_to_end_csv_summary_bins_and_failures(tmp_path):
         np.testing.assert_allclose(R.reshape(3, 3), est_T[i, :3, :3], atol=1e-6)
         np.testing.assert_allclose(t, est_T[i, :3, 3] * 1000.0, atol=1e-3)
         assert 0.0 <= float(r[3]) <= 1.0 and float(r[6]) > 0.0
+        assert float(r[3]) == pytest.approx(float(est_conf[i]), abs=1e-6)  # score = confidence
     back = ev.read_bop_csv(doc["files"]["bop_csv"])
     assert len(back) == len(body)
 
@@ -105,11 +124,23 @@ def test_synthetic_end_to_end_csv_summary_bins_and_failures(tmp_path):
     pp = _csv_rows(doc["files"]["per_pair_csv"])
     head, prow = pp[0], pp[1:]
     assert len(prow) == 4
-    col = {k: head.index(k) for k in ("pair", "valid", "bin", "geodesic_deg", "re_deg")}
+    col = {k: head.index(k) for k in ("pair", "valid", "bin", "geodesic_deg", "re_deg",
+                                      "status", "confidence", "false_valid")}
     assert [int(r[col["valid"]]) for r in prow] == est_valid.astype(int).tolist()
+    assert [r[col["status"]] for r in prow] == [STATUS_NAMES[k] for k in est_status]
     assert prow[fail_idx][col["re_deg"]] == "inf"
+    assert prow[fail_idx][col["status"]] == "no_consensus"
+    assert float(prow[fail_idx][col["confidence"]]) == 0.0
     jl = [json.loads(x) for x in open(doc["files"]["per_pair_jsonl"])]
     assert len(jl) == 4 and jl[fail_idx]["valid"] is False and jl[fail_idx]["mssd"] is None
+    assert jl[fail_idx]["status"] == "no_consensus" and jl[fail_idx]["false_valid"] is False
+    # false valid = valid with rotation error > 30 deg (asymmetric objects: re_sym == re)
+    for rec in jl:
+        if rec["valid"]:
+            assert rec["re_sym"] == pytest.approx(rec["re"], abs=1e-9)
+            assert rec["false_valid"] == (math.degrees(rec["re"]) > 30.0)
+    assert c["false_valid"] == sum(rec["false_valid"] for rec in jl) == \
+        doc["overall"]["false_valid"]
 
     # --- bins and geodesic distances, computed here from the specs and the GT poses
     for r, s in zip(prow, specs):
@@ -132,6 +163,9 @@ def test_synthetic_end_to_end_csv_summary_bins_and_failures(tmp_path):
     md = (out_dir / "summary.md").read_text()
     assert "| Matcher | Depth | AR | VSD | MSSD | MSPD | ADD |" in md
     assert "| SIFT | Manual (GT) |" in md and "[3pi/4, pi]" in md
+    assert "## Failures by status" in md and f"| no_consensus | {fbs['no_consensus']} |" in md
+    assert f"| **failed (total)** | {c['failed']} |" in md
+    assert "| pairs | valid | false valid |" in md
     assert (out_dir / "recall_curves.png").read_bytes()[:8] == PNG
     # the pair list written is the one given
     assert [s.to_json() for s in ev.load_specs(doc["files"]["pairs"])] == \
@@ -139,10 +173,38 @@ def test_synthetic_end_to_end_csv_summary_bins_and_failures(tmp_path):
 
 
 def test_viewpoint_gap_preset(tmp_path):
+    # pair 0 (axis x, 20 deg) is made a constructed false-valid pose: valid, status ok, but
+    # its rotation is 120 deg about z away from the reference's (>= 100 deg from the truth)
+    calls = []
+
+    def wrapped(params, batch, config):
+        out = dict(infer(params, batch, config))
+        if len(calls) < 2:                          # warm-up + timed call of batch 0
+            T = np.array(out["T_query"])
+            T[0] = batch["T_ref"][0]
+            T[0, :3, :3] = T[0, :3, :3] @ Rotation.from_rotvec(
+                [0, 0, math.radians(120)]).as_matrix()
+            v, st, cf = (np.array(out[k]) for k in ("valid", "status", "confidence"))
+            v[0], st[0], cf[0] = True, OK, 0.9
+            out.update(T_query=T, valid=v, status=st, confidence=cf)
+        calls.append(1)
+        return out
+
     doc = ev.run("synthetic", out=str(tmp_path), preset="viewpoint-gap", n_pairs=1,
                  angles=(20.0, 90.0), config=CFG, hw=HW, batch_size=BATCH, progress=False,
-                 verbose=False)
+                 verbose=False, infer_fn=wrapped)
     assert doc["counts"]["attempted"] == 4
+    jl = [json.loads(x) for x in open(tmp_path / "per_pair.jsonl")]
+    assert jl[0]["valid"] and jl[0]["false_valid"] and math.degrees(jl[0]["re"]) > 90
+    n_fv = sum(r["false_valid"] for r in jl)
+    assert n_fv >= 1 and doc["counts"]["false_valid"] == n_fv == doc["overall"]["false_valid"]
+    vg = doc["viewpoint_gap"]
+    assert vg["cells"]["x"]["20"]["false_valid"] == 1
+    assert sum(c["false_valid"] for cs in vg["cells"].values() for c in cs.values()) == n_fv
+    assert vg["false_valid"] == n_fv
+    assert sum(vg["failures_by_status"].values()) == doc["counts"]["failed"] == \
+        sum(sum(c["failures_by_status"].values()) for cs in vg["cells"].values()
+            for c in cs.values())
     g = json.loads((tmp_path / "viewpoint_gap.json").read_text())
     assert g["axes"] == ["x", "z"] and g["angles"] == [20.0, 90.0]
     for ax in ("x", "z"):
@@ -150,12 +212,13 @@ def test_viewpoint_gap_preset(tmp_path):
         assert all(c["count"] == 1 for c in g["cells"][ax].values())
     md = (tmp_path / "viewpoint_gap.md").read_text().splitlines()
     tab = [ln for ln in md if ln.startswith("| X |") or ln.startswith("| Z |")]
-    assert len(tab) == 4                      # AR/ADD table + median-error table
+    assert len(tab) == 6                      # AR/ADD, median-error and false-valid tables
     assert len(tab[0].strip("|").split("|")) == 1 + 2 * 2
+    assert tab[4].startswith("| X | 1/1")      # the constructed false-valid pose, cell x/20
+    assert any("False-valid poses" in ln for ln in md)
     assert (tmp_path / "viewpoint_gap.png").read_bytes()[:8] == PNG
     # the paper's set-up: the query camera is the reference camera rotated about the
     # world (object) axis through the object; checked on the written GT poses
-    jl = [json.loads(x) for x in open(tmp_path / "per_pair.jsonl")]
     specs = ev.load_specs(str(tmp_path / "pairs.json"))
     for rec, s in zip(jl, specs):
         assert rec["tag_axis"] == s.axis_name
@@ -341,3 +404,32 @@ def test_command_line(tmp_path):
     assert (tmp_path / "cli" / "singref6dsiftoracle_synthetic-test.csv").exists()
     with pytest.raises(ValueError, match="loftr_weights"):
         ev.main(["--matcher", "loftr", "--out", str(tmp_path / "x")])
+
+
+def test_symmetric_rotation_error_and_failure_table():
+    # a box with a 180-degree symmetry about z: the flipped pose is not a false-valid one
+    mesh = synth.make_object("box")
+    sym = np.eye(4)
+    sym[:3, :3] = Rotation.from_rotvec([0, 0, math.pi]).as_matrix()
+    model = ev.EvalModel.from_mesh(mesh, symmetries_discrete=[sym])
+    T_gt = synth.look_at_pose(0.45, 30.0, 35.0, 0.0).astype(np.float64)
+    flipped = T_gt @ sym
+    assert math.degrees(ev.rotation_error_rad(flipped, T_gt)) == pytest.approx(180, abs=1e-4)
+    assert ev._sym_rotation_error(flipped, T_gt, model) == pytest.approx(0.0, abs=1e-5)
+    off = T_gt.copy()
+    off[:3, :3] = off[:3, :3] @ Rotation.from_rotvec([math.radians(40), 0, 0]).as_matrix()
+    assert math.degrees(ev._sym_rotation_error(off, T_gt, model)) == pytest.approx(40, abs=1e-4)
+    # summaries: failures by status add up; false valid counted; the table lists all codes
+    recs = [{"valid": True, "false_valid": False, "status": "ok"},
+            {"valid": True, "false_valid": True, "status": "ok"},
+            {"valid": False, "false_valid": False, "status": "too_few_matches"},
+            {"valid": False, "false_valid": False, "status": "too_few_matches"},
+            {"valid": False, "false_valid": False, "status": "rejected_by_verification"}]
+    counts = {"failures_by_status": {n: 0 for n in STATUS_NAMES[1:]}, "false_valid": 1}
+    for r in recs:
+        if not r["valid"]:
+            counts["failures_by_status"][r["status"]] += 1
+    md = ev.failure_table(counts)
+    assert "| too_few_matches | 2 |" in md and "| rejected_by_verification | 1 |" in md
+    assert "| empty_mask | 0 |" in md and "| **failed (total)** | 3 |" in md
+    assert "rotation error > 30°) | 1 |" in md

@@ -68,7 +68,7 @@ import numpy as np
 from singref6d_jax.data.pairs import (BIN_LABELS, PairSet, build_pairs, load_pairs,
                                       save_pairs, viewpoint_bin)
 from singref6d_jax.metrics.pose import (ADD_THRESHOLD, EvalModel, pose_errors, recall,
-                                        rotation_error_rad, summarize)
+                                        rotation_error_rad, summarize, summarize_by)
 from singref6d_jax.status import OK, STATUS_NAMES, status_name
 
 __all__ = [
@@ -927,13 +927,7 @@ def summarize_records(records: Sequence[Mapping]) -> dict:
 
 def summarize_records_by(records: Sequence[Mapping], groups: Sequence) -> dict:
     """:func:`summarize_records` per group label, in first-appearance order."""
-    if len(groups) != len(records):
-        raise ValueError(f"groups: got {len(groups)} labels, expected one per record "
-                         f"({len(records)})")
-    by: dict = {}
-    for r, g in zip(records, groups):
-        by.setdefault(g, []).append(r)
-    return {g: summarize_records(rs) for g, rs in by.items()}
+    return summarize_by(records, groups, fn=summarize_records)
 
 
 def summary_table(rows: Sequence[tuple[str, str, Mapping]]) -> str:

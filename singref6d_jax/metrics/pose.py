@@ -520,8 +520,9 @@ def summarize(records: Sequence[Mapping]) -> dict:
     return out
 
 
-def summarize_by(records: Sequence[Mapping], groups: Sequence) -> dict:
-    """:func:`summarize` per group label (e.g. the pair's viewpoint bin or object id).
+def summarize_by(records: Sequence[Mapping], groups: Sequence, fn=None) -> dict:
+    """:func:`summarize` (or ``fn``, a function of a record list) per group label (e.g. the
+    pair's viewpoint bin or object id).
 
     Args:
       records: :func:`pose_errors` dicts. groups: one hashable label per record.
@@ -534,4 +535,5 @@ def summarize_by(records: Sequence[Mapping], groups: Sequence) -> dict:
     by: dict = {}
     for r, g in zip(records, groups):
         by.setdefault(g, []).append(r)
-    return {g: summarize(rs) for g, rs in by.items()}
+    fn = summarize if fn is None else fn
+    return {g: fn(rs) for g, rs in by.items()}

@@ -329,14 +329,17 @@ def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig,
     th2 = cfg.inlier_threshold ** 2
     Th, score = _msac_hypotheses(key, src, dst, valid, valid_s, cfg)
 
+    def supported(num):
+        return (num >= cfg.min_inliers) & (num >= cfg.min_inlier_fraction * n_valid)
+
     if verify is None:
         best = jnp.argmax(score)
         T = _irls(Th[best], src, dst, valid, weight, cfg)
-        from_matches = jnp.isfinite(score[best])
-        dense_ok = jnp.array(True)
-        strong = jnp.array(False)
         inliers = valid & (_residuals_sq(T, src, dst) < th2)
         num = jnp.sum(inliers).astype(jnp.int32)
+        support = supported(num) & jnp.isfinite(score[best])
+        spans = span_ratio(src, inliers, valid) >= cfg.min_span
+        dense_ok, strong = jnp.array(True), jnp.array(False)
         conf = num / nv
     else:
         # every hypothesis is checked densely (as cheap as its MSAC score), so a wrong
@@ -353,29 +356,22 @@ def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig,
             cand_ok = jnp.concatenate([cand_ok, jnp.ones((G,), bool)])
         Tr = verify.refine(Tk)                    # [K', 4, 4], K' a multiple of K
         Tk, cand_ok = Tr, jnp.tile(cand_ok, Tr.shape[0] // Tk.shape[0])
+        cand_ok = cand_ok & jnp.all(jnp.isfinite(Tk), (-2, -1))
         inl_k = valid[None] & (_residuals_sq(Tk, src[None], dst[None]) < th2)   # [K, N]
-        num_k = jnp.sum(inl_k, -1)
-        frac_k = num_k / nv
-        rank, conf_k, acc_k = verify.score(Tk, frac_k)
-        # candidates that pass every acceptance test rank above all others
+        num_k = jnp.sum(inl_k, -1).astype(jnp.int32)
+        rank, conf_k, acc_k = verify.score(Tk, num_k / nv)
+        support_k = supported(num_k)
         spans_k = jax.vmap(lambda i: span_ratio(src, i, valid))(inl_k) >= cfg.min_span
-        passes = acc_k & (((num_k >= cfg.min_inliers) & (num_k >= cfg.min_inlier_fraction
-                                                           * n_valid) & spans_k)
-                          | verify.strong(conf_k))
-        best = jnp.argmax(jnp.where(cand_ok & jnp.all(jnp.isfinite(Tk), (-2, -1)),
-                                    rank + 4.0 * passes, -jnp.inf))
-        T = Tk[best]
-        inliers = inl_k[best]
-        num = jnp.sum(inliers).astype(jnp.int32)
-        from_matches = cand_ok[best]
-        dense_ok = acc_k[best]
-        strong = verify.strong(conf_k[best]) & dense_ok
+        strong_k = verify.strong(conf_k) & acc_k
+        # candidates that pass every acceptance test rank above all others
+        passes = acc_k & ((support_k & spans_k) | strong_k)
+        best = jnp.argmax(jnp.where(cand_ok, rank + 4.0 * passes, -jnp.inf))
+        T, inliers, num = Tk[best], inl_k[best], num_k[best]
+        support, spans = support_k[best] & cand_ok[best], spans_k[best]
+        dense_ok, strong = acc_k[best], strong_k[best] & cand_ok[best]
         conf = conf_k[best]
 
     finite = jnp.all(jnp.isfinite(T))
-    support = ((num >= cfg.min_inliers) & (num >= cfg.min_inlier_fraction * n_valid)
-               & from_matches)
-    spans = span_ratio(src, inliers, valid) >= cfg.min_span
     matched_ok = support & spans
     is_valid = finite & dense_ok & (matched_ok | strong)
     # the first reason that applies, most fundamental first

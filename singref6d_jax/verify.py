@@ -12,15 +12,18 @@ projected, must land
 * and never in front of the visible surface (a free-space violation); points behind it
   are occluded in that view and count neither way;
 
-and symmetrically the reference points under ``inv(T_q2r)`` in the query. The score of a
-direction is ``consistent - violation_weight * violating`` (fractions of its points); the
-pose's confidence is the mean over both directions, clipped to [0, 1].
+and symmetrically the reference points under ``inv(T_q2r)`` in the query. Shape alone
+cannot tell a turned cylinder or box from the right pose, so the intensities of the
+consistent points are compared too (normalised cross-correlation of the blurred gray
+images, blind to gain and offset). The score of a direction is
+``(consistent - violation_weight * violating) * max(ncc, 0) ** ncc_power`` (fractions of its
+points); the pose's confidence is the mean over both directions, clipped to [0, 1].
 
 Hypotheses also come from the two point clouds alone (:func:`geometric_hypotheses`): a fixed
 near-uniform grid of rotations (super-Fibonacci spirals, Alexa 2022) with the centroids
-aligned, ranked by the same score, the best few refined by trimmed point-to-point ICP.
-They let a pair with too few correct matches still get a pose, which must then pass the
-stricter ``strong_score``.
+aligned and a few coarse ICP steps, ranked by the shape part of the score; the best few are
+refined by trimmed point-to-point ICP. They let a pair with too few correct matches still
+get a pose, which must then pass the stricter ``strong_score``.
 
 Everything is static-shaped and unbatched (``vmap`` for batches), jit-compiled with the
 rest of the pose stage. Used through :func:`make_verifier` by
@@ -69,8 +72,9 @@ class VerifyConfig:
     geometric: number of rotations in the grid of geometric hypotheses (0 = none).
     geometric_keep: how many of them (best by score) are refined and become candidates.
     geometric_icp_iters: ICP iterations refining each kept geometric hypothesis.
-    icp_iters: ICP iterations on every candidate (0 = none); the unrefined candidates stay
-      in the pool, so refinement can only add options.
+    icp_iters: ICP iterations on every candidate (0 = none, the default: measured on the
+      viewpoint-gap preset it did not raise AR); the unrefined candidates stay in the pool,
+      so refinement can only add options.
     """
     num_points: int = 256
     depth_tolerance: float = 0.03

@@ -4,6 +4,8 @@
   python scripts/convert_weights.py loftr --src outdoor_ds.ckpt --out loftr_outdoor.npz
 
 Run `python scripts/convert_weights.py {depth,loftr} --help` for each converter's options.
+`singref6d weights convert FILE [--kind K] [--out OUT.npz]` does the same with the options
+taken from the file name; `singref6d weights fetch NAME` downloads and converts a named one.
 """
 import sys
 

@@ -1,4 +1,4 @@
-"""Command line: ``python -m singref6d_jax {pose,depth,match,demo}`` (also ``singref6d``).
+"""Command line: ``python -m singref6d_jax {pose,depth,match,demo,weights}`` (also ``singref6d``).
 
 * ``pose``: query + reference images, their mask PNGs and a camera JSON
   (``K_query``, ``K_ref`` 3x3 pinhole intrinsics, ``T_ref`` 4x4 rigid object->reference
@@ -10,8 +10,13 @@
 * ``depth``: an image -> ``.npy`` (metres) + a colour PNG with a scale bar.
 * ``match``: an image pair -> ``.npz`` (the padded matches) + a PNG of the matches.
 * ``demo``: the synthetic demo.
+* ``weights``: ``list`` the named pretrained checkpoints, ``fetch NAME...`` (download +
+  convert into the cache, prints the paths), ``convert FILE [--kind K] [--out OUT.npz]``
+  (:mod:`singref6d_jax.weights`).
 
-Without ``--depth-weights`` the pipeline needs depth files (oracle depth); without
+``--depth-weights`` / ``--loftr-weights`` take a converted ``.npz``, an official file
+(converted once into the cache), a registry name (``weights list``) or
+``hf://owner/repo/file[@rev]``. Without ``--depth-weights`` the pipeline needs depth files (oracle depth); without
 ``--loftr-weights`` it matches with SIFT. JAX's persistent compilation cache is enabled, so
 repeated runs do not recompile.
 """
@@ -127,9 +132,11 @@ def _read_camera(path) -> dict:
 
 
 def _add_weight_args(p):
-    p.add_argument("--depth-weights", default=None, help="converted DAv2 .npz (learned depth)")
+    p.add_argument("--depth-weights", default=None,
+                   help="DAv2 weights: .npz, official file or name, e.g. dav2-metric-hypersim-vits")
     p.add_argument("--scaler-ckpt", default=None, help="trained token scalers (scaler.npz)")
-    p.add_argument("--loftr-weights", default=None, help="converted LoFTR .npz (else SIFT)")
+    p.add_argument("--loftr-weights", default=None,
+                   help="LoFTR weights: .npz, official file or name, e.g. loftr-outdoor (else SIFT)")
     p.add_argument("--depth-prior", action="store_true",
                    help="refine the learned depth with the given raw depth")
     p.add_argument("--depth-scale", type=float, default=0.001,
@@ -267,7 +274,9 @@ def _cmd_match(args) -> int:
         from singref6d_jax.convert.loftr import load_pretrained
         from singref6d_jax.models.loftr import loftr
 
-        params, cfg = load_pretrained(args.loftr_weights)
+        from singref6d_jax.weights import resolve_weights
+
+        params, cfg = load_pretrained(resolve_weights(args.loftr_weights, "loftr"))
         if cfg.depth_fusion != "none":
             if not (args.query_depth and args.ref_depth):
                 raise ValueError("match: depth-aware LoFTR needs --query-depth and --ref-depth "
@@ -323,12 +332,23 @@ def main(argv=None) -> int:
     p.add_argument("ref")
     for f in ("query_mask", "ref_mask", "query_depth", "ref_depth"):
         p.add_argument("--" + f.replace("_", "-"), dest=f, default=None)
-    p.add_argument("--loftr-weights", default=None)
+    p.add_argument("--loftr-weights", default=None,
+                   help="LoFTR weights: .npz, official file or name, e.g. loftr-outdoor (else SIFT)")
     p.add_argument("--depth-scale", type=float, default=0.001)
     p.add_argument("--out", default="outputs/match")
 
     add_demo_args(sub.add_parser("demo", help="pose of a synthetic object pair"))
+    from singref6d_jax.weights import add_weights_args, run_weights_args
+
+    add_weights_args(sub.add_parser("weights", help="named pretrained checkpoints: list, "
+                                                    "fetch, convert"))
     args = ap.parse_args(argv)
+    if args.cmd == "weights":
+        try:
+            return run_weights_args(args)
+        except (ValueError, OSError) as e:
+            print(f"singref6d weights: error: {e}", file=sys.stderr)
+            return 2
     _enable_compilation_cache()
     try:
         if args.cmd == "pose":

@@ -44,10 +44,10 @@ def add_demo_args(p):
     p.add_argument("--hypotheses", type=int, default=1024, help="RANSAC hypotheses")
     p.add_argument("--threshold", type=float, default=0.01, help="RANSAC inlier threshold, m")
     p.add_argument("--depth-weights", default=None,
-                   help="converted DAv2 .npz: use the learned depth instead of the oracle")
+                   help="DAv2 weights (converted .npz, official file or registry name): use the learned depth instead of the oracle")
     p.add_argument("--scaler-ckpt", default=None, help="trained token scalers (scaler.npz)")
     p.add_argument("--loftr-weights", default=None,
-                   help="converted LoFTR .npz: use depth-aware LoFTR instead of SIFT")
+                   help="LoFTR weights (converted .npz, official file or registry name): use depth-aware LoFTR instead of SIFT")
     return p
 
 

@@ -757,6 +757,21 @@ def pipeline_from_args(depth: str = "oracle", matcher: str = "sift", *,
         if v is None:
             raise ValueError(f"{name}: got None, expected a weight file for depth={depth!r}, "
                              f"matcher={matcher!r} (--{name.replace('_', '-')})")
+        if name != "scaler_ckpt" and not (str(v).endswith(".npz") and os.path.exists(v)):
+            # a registry name, hf:// spec or official file -> its converted .npz
+            from singref6d_jax.weights import WeightsNotCachedError, resolve_weights
+
+            kind = "depth" if name == "depth_weights" else "loftr"
+            try:
+                v = str(resolve_weights(v, kind, what=name))
+            except WeightsNotCachedError:
+                raise
+            except FileNotFoundError:
+                raise ValueError(f"{name}: got {v!r}, which does not exist") from None
+            if name == "depth_weights":
+                depth_weights = v
+            else:
+                loftr_weights = v
         if not os.path.exists(v):
             raise ValueError(f"{name}: got {v!r}, which does not exist")
     if not need:
@@ -1238,9 +1253,11 @@ def add_eval_args(p):
     p.add_argument("--seed", type=int, default=0, help="pair sampling and RANSAC seed")
     p.add_argument("--depth", default="oracle", choices=("oracle", "learned"))
     p.add_argument("--matcher", default="sift", choices=("sift", "loftr"))
-    p.add_argument("--depth-weights", default=None, help="converted depth model .npz")
+    p.add_argument("--depth-weights", default=None,
+                   help="DAv2 weights: converted .npz, official file, registry name (weights list)")
     p.add_argument("--scaler-ckpt", default=None, help="token-scaler checkpoint directory")
-    p.add_argument("--loftr-weights", default=None, help="converted LoFTR .npz")
+    p.add_argument("--loftr-weights", default=None,
+                   help="LoFTR weights: converted .npz, official file, registry name (weights list)")
     p.add_argument("--depth-prior", action="store_true",
                    help="refine learned depth with the dataset depth (paper's depth prior)")
     p.add_argument("--preset", default=None, choices=PRESETS)

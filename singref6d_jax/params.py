@@ -65,12 +65,14 @@ def load_params(depth_weights=None, scaler_ckpt=None, loftr_weights=None, *,
     """Build ``params = {"depth", "scaler", "matcher"}`` and the matching ``PipelineConfig``.
 
     Args:
-      depth_weights: converted Depth-Anything-V2 ``.npz`` (``convert_weights.py depth``).
+      depth_weights: Depth-Anything-V2 weights: a converted ``.npz``, an official file
+        (converted once into the cache), a registry name (``dav2-metric-hypersim-vits``) or
+        ``hf://owner/repo/file[@rev]`` (:func:`singref6d_jax.weights.resolve_weights`).
         ``None``: the pipeline uses oracle depth from the batch.
       scaler_ckpt: trained scalers (``scaler.npz`` or its run directory). ``None`` with
         depth weights: fresh zero-initialised scalers, i.e. exactly the vanilla DAv2 output
         (a warning says so).
-      loftr_weights: converted LoFTR ``.npz`` (``convert_weights.py loftr``). ``None``: SIFT.
+      loftr_weights: LoFTR weights, in the same forms (``loftr-outdoor``). ``None``: SIFT.
       depth_prior: refine the learned depth with the batch's raw depth when present.
       max_depth: metric range used when ``depth_weights`` is a relative (disparity)
         checkpoint (the paper's depth scale, 19.0, by default).
@@ -81,6 +83,7 @@ def load_params(depth_weights=None, scaler_ckpt=None, loftr_weights=None, *,
       partially.
     """
     from singref6d_jax.pipeline import PipelineConfig
+    from singref6d_jax.weights import resolve_weights
 
     params: dict = {}
     kw: dict = dict(pipeline_overrides)
@@ -91,7 +94,7 @@ def load_params(depth_weights=None, scaler_ckpt=None, loftr_weights=None, *,
         from singref6d_jax.models import depth_anything as dav2
         from singref6d_jax.models import singref_depth as sd
 
-        dparams, dcfg = dav2.load_pretrained(_existing(depth_weights, "depth_weights"))
+        dparams, dcfg = dav2.load_pretrained(resolve_weights(depth_weights, "depth"))
         if not dcfg.metric:
             md = 19.0 if max_depth is None else float(max_depth)
             warnings.warn(f"depth_weights: a relative (disparity) checkpoint; using the metric "
@@ -111,7 +114,7 @@ def load_params(depth_weights=None, scaler_ckpt=None, loftr_weights=None, *,
     if loftr_weights is not None:
         from singref6d_jax.convert.loftr import load_pretrained as load_loftr
 
-        params["matcher"], lcfg = load_loftr(_existing(loftr_weights, "loftr_weights"))
+        params["matcher"], lcfg = load_loftr(resolve_weights(loftr_weights, "loftr"))
         kw.update(matcher="loftr", loftr=lcfg)
     else:
         kw.setdefault("matcher", "sift")

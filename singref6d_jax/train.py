@@ -140,8 +140,9 @@ class TrainConfig:
     Model:
       model: ``"singref"`` (DAv2 + token scalers) or ``"tiny"`` (a two-conv stand-in with
         the same ``{"depth", "scaler"}`` layout, for pipeline checks without weights).
-      encoder: ``"vits"``, ``"vitb"`` or ``"vitl"``. weights: converted DAv2 ``.npz``
-        (``scripts/convert_weights.py``); ``""`` = random init from ``seed`` (benchmarks,
+      encoder: ``"vits"``, ``"vitb"`` or ``"vitl"``. weights: DAv2 weights -- a converted
+        ``.npz``, an official file, a registry name (``dav2-metric-hypersim-vits``) or
+        ``hf://...`` (:func:`singref6d_jax.weights.resolve_weights`); ``""`` = random init from ``seed`` (benchmarks,
         tests). max_depth: the metric head's depth scale (paper: 19.0). input_size: the
         network's shorter side after DAv2's preprocessing (518: 640x480 -> 686x518).
     Optimisation:
@@ -592,10 +593,10 @@ def _singref_model(cfg: TrainConfig, key: jax.Array) -> ModelSpec:
 
     depth_params = None
     if cfg.weights:
-        path = cfg.weights if cfg.weights.endswith(".npz") else cfg.weights + ".npz"
-        if not os.path.exists(path):
-            raise FileNotFoundError(f"weights: missing file {path} (convert the DAv2 "
-                                    "checkpoint with scripts/convert_weights.py)")
+        from singref6d_jax.weights import resolve_weights
+
+        # a converted .npz, an official file, a registry name or hf://...
+        path = resolve_weights(cfg.weights, "depth", what="weights")
         depth_params, dcfg = dav2.load_pretrained(path)
         if not dcfg.metric:
             warnings.warn(f"weights {path}: a relative (disparity) DAv2 checkpoint; training "

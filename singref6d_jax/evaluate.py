@@ -1194,7 +1194,8 @@ def run(dataset: str = "synthetic", *, root: str | None = None, out: str = "outp
         "preset": preset, "seed": seed, "setting": {"matcher": config.matcher,
                                                     "depth": config.depth,
                                                     "depth_prior": config.depth_prior,
-                                                    "crop_size": config.crop_size},
+                                                    "crop_size": config.crop_size,
+                                                    "verify": config.verify is not None},
         "counts": {**counts, "bop_csv_rows": n_csv},
         "pair_stats": _jsonable(pairs.stats), "pair_meta": _jsonable(pairs.meta),
         "overall": overall, "by_bin": by_bin,
@@ -1260,6 +1261,8 @@ def add_eval_args(p):
                    help="LoFTR weights: converted .npz, official file, registry name (weights list)")
     p.add_argument("--depth-prior", action="store_true",
                    help="refine learned depth with the dataset depth (paper's depth prior)")
+    p.add_argument("--no-verify", action="store_true",
+                   help="match-only RANSAC (the paper's pose stage): no dense verification")
     p.add_argument("--preset", default=None, choices=PRESETS)
     p.add_argument("--angles", type=float, nargs="+", default=None,
                    help="viewpoint-gap angles in degrees (default 15 30 45 60 75 90 120 150)")
@@ -1292,6 +1295,8 @@ def main(argv=None) -> dict:
                                         scaler_ckpt=args.scaler_ckpt,
                                         loftr_weights=args.loftr_weights,
                                         depth_prior=args.depth_prior)
+    if args.no_verify:
+        config = config.replace(verify=None)
     lk = {}
     if args.split is not None:
         lk["split"] = args.split

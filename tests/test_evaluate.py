@@ -393,14 +393,19 @@ def test_command_line(tmp_path):
                        text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     for flag in ("--dataset", "--root", "--pairs", "--depth", "--matcher", "--preset",
-                 "--pair-list", "--depth-weights", "--scaler-ckpt", "--loftr-weights"):
+                 "--pair-list", "--depth-weights", "--scaler-ckpt", "--loftr-weights",
+                 "--no-verify"):
         assert flag in r.stdout
     doc = ev.main(["--dataset", "synthetic", "--pairs", "2", "--seed", "5", "--size",
                    str(HW[0]), str(HW[1]), "--batch-size", str(BATCH), "--out",
                    str(tmp_path / "cli"), "--no-progress"])
     assert doc["counts"]["attempted"] == 2 and doc["seed"] == 5
     assert doc["setting"] == {"matcher": "sift", "depth": "oracle", "depth_prior": False,
-                              "crop_size": 256}
+                              "crop_size": 256, "verify": True}
+    off = ev.main(["--dataset", "synthetic", "--pairs", "2", "--seed", "5", "--size",
+                   str(HW[0]), str(HW[1]), "--batch-size", str(BATCH), "--out",
+                   str(tmp_path / "cli_nv"), "--no-progress", "--no-verify"])
+    assert off["setting"]["verify"] is False and off["counts"]["attempted"] == 2
     assert (tmp_path / "cli" / "singref6dsiftoracle_synthetic-test.csv").exists()
     with pytest.raises(ValueError, match="loftr_weights"):
         ev.main(["--matcher", "loftr", "--out", str(tmp_path / "x")])

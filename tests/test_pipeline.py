@@ -133,6 +133,9 @@ def test_bad_input_and_invalid_pairs(pairs, learned):
     qd[1] = np.nan
     out = infer(None, {**b, "query_mask": qm, "query_depth": qd}, cfg)
     assert not np.asarray(out["valid"]).any()
+    from singref6d_jax.status import status_names
+    assert status_names(out["status"]) == ["empty_mask", "no_depth_at_matches"]
+    assert int(np.asarray(out["matches"].valid)[1].sum()) >= 3    # matches, but no depth
     assert np.all(np.isfinite(np.asarray(out["T_query"])))
     np.testing.assert_array_equal(np.asarray(out["T_query"]), b["T_ref"])
     params, lcfg = learned

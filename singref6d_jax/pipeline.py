@@ -274,8 +274,8 @@ def _encode_jit(params, rgb, mask, K, depth, cfg):
 
 @partial(jax.jit, static_argnames=("cfg",))
 def _core_loftr(params, q_in, ref, T_ref, key, cfg):
-    """One jit: query crop -> depth -> LoFTR features -> matching against the encoded
-    reference -> pose."""
+    """One jit: query full-frame depth -> crop -> LoFTR features -> matching against the
+    encoded reference -> pose."""
     from singref6d_jax.models.loftr import loftr
 
     q = _encode_side(params, *q_in, cfg)

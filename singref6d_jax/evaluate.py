@@ -1014,43 +1014,39 @@ def viewpoint_gap_table(records: Sequence[Mapping]) -> tuple[dict, str]:
     axes = list(OrderedDict.fromkeys(k[0] for k in keys))
     angles = sorted({k[1] for k in keys})
     cells = {ax: {a: by[(ax, a)] for a in angles if (ax, a) in by} for ax in axes}
-    head = "| Axis \\ alpha | " + " | ".join(f"{a:g}° AR | {a:g}° ADD" for a in angles) + " |"
-    lines = [head, "|---|" + "---|" * (2 * len(angles))]
-    for ax in axes:
-        row = [ax.upper()]
-        for a in angles:
-            s = cells[ax].get(a)
-            row += ["-", "-"] if s is None else [_pct(s["ar"]), _pct(s["add_0.1d"])]
-        lines.append("| " + " | ".join(row) + " |")
-    lines += ["", "Median rotation error (deg, valid estimates) and valid/pairs:", "",
-              "| Axis \\ alpha | " + " | ".join(f"{a:g}°" for a in angles) + " |",
-              "|---|" + "---|" * len(angles)]
-    for ax in axes:
-        row = [ax.upper()]
-        for a in angles:
-            s = cells[ax].get(a)
-            if s is None:
-                row.append("-")
-            else:
-                med = "-" if s["re_deg_median"] is None else f"{s['re_deg_median']:.1f}"
-                row.append(f"{med} ({s['valid_count']}/{s['count']})")
-        lines.append("| " + " | ".join(row) + " |")
+
+    def rows(cell, width):
+        """One markdown row per axis: ``cell(summary)`` -> ``width`` strings per angle."""
+        out = []
+        for ax in axes:
+            row = [ax.upper()]
+            for a in angles:
+                s = cells[ax].get(a)
+                row += ["-"] * width if s is None else cell(s)
+            out.append("| " + " | ".join(row) + " |")
+        return out
+
+    def median_cell(s):
+        med = "-" if s["re_deg_median"] is None else f"{s['re_deg_median']:.1f}"
+        return [f"{med} ({s['valid_count']}/{s['count']})"]
+
+    def failure_cell(s):
+        f = ", ".join(f"{n} {c}" for n, c in s["failures_by_status"].items() if c)
+        return [f"{s['false_valid']}/{s['valid_count']}" + (f"; {f}" if f else "")]
+
     total = summarize_records(records)
+    per_angle = "| Axis \\ alpha | " + " | ".join(f"{a:g}°" for a in angles) + " |"
+    lines = ["| Axis \\ alpha | " + " | ".join(f"{a:g}° AR | {a:g}° ADD" for a in angles) + " |",
+             "|---|" + "---|" * (2 * len(angles))]
+    lines += rows(lambda s: [_pct(s["ar"]), _pct(s["add_0.1d"])], 2)
+    lines += ["", "Median rotation error (deg, valid estimates) and valid/pairs:", "",
+              per_angle, "|---|" + "---|" * len(angles)]
+    lines += rows(median_cell, 1)
     lines += ["", f"False-valid poses (valid, rotation error > {FALSE_VALID_DEG:g}°) / valid, "
               f"and failures by status (overall: {total['false_valid']} false valid of "
               f"{total['valid_count']} valid, {total['failed']} failed of {total['count']}):",
-              "", "| Axis \\ alpha | " + " | ".join(f"{a:g}°" for a in angles) + " |",
-              "|---|" + "---|" * len(angles)]
-    for ax in axes:
-        row = [ax.upper()]
-        for a in angles:
-            s = cells[ax].get(a)
-            if s is None:
-                row.append("-")
-            else:
-                f = ", ".join(f"{n} {c}" for n, c in s["failures_by_status"].items() if c)
-                row.append(f"{s['false_valid']}/{s['valid_count']}" + (f"; {f}" if f else ""))
-        lines.append("| " + " | ".join(row) + " |")
+              "", per_angle, "|---|" + "---|" * len(angles)]
+    lines += rows(failure_cell, 1)
     doc = {"angles": angles, "axes": axes,
            "cells": {ax: {f"{a:g}": c for a, c in cs.items()} for ax, cs in cells.items()},
            "false_valid": total["false_valid"],

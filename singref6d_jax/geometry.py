@@ -64,6 +64,17 @@ def _check_finite(M: np.ndarray, batch, name: str, what: str) -> None:
                          f"{M[i, r, c]}), expected {what}")
 
 
+def _matrices(A, n: int, name: str, what: str):
+    """``(A as an array, its batch shape, A as float64 [-1, n, n])`` after checking that it
+    is a real ``[..., n, n]`` array; ``ValueError`` naming ``name`` otherwise."""
+    A = np.asarray(A)
+    if A.ndim < 2 or A.shape[-2:] != (n, n):
+        raise ValueError(f"{name}: got shape {A.shape}, expected [..., {n}, {n}] {what}")
+    if not np.issubdtype(A.dtype, np.floating) and not np.issubdtype(A.dtype, np.integer):
+        raise ValueError(f"{name}: got dtype {A.dtype}, expected a real floating dtype")
+    return A, A.shape[:-2], A.astype(np.float64).reshape((-1, n, n))
+
+
 def check_intrinsics(K, name: str = "K") -> np.ndarray:
     """Validate (host side) pinhole intrinsics of shape ``[..., 3, 3]``.
 
@@ -76,13 +87,7 @@ def check_intrinsics(K, name: str = "K") -> np.ndarray:
     ``K_query[2]``), the offending value and what was expected. Returns ``K`` as a float32
     NumPy array.
     """
-    K = np.asarray(K)
-    if K.ndim < 2 or K.shape[-2:] != (3, 3):
-        raise ValueError(f"{name}: got shape {K.shape}, expected [..., 3, 3] intrinsics")
-    if not np.issubdtype(K.dtype, np.floating) and not np.issubdtype(K.dtype, np.integer):
-        raise ValueError(f"{name}: got dtype {K.dtype}, expected a real floating dtype")
-    batch = K.shape[:-2]
-    M = K.astype(np.float64).reshape((-1, 3, 3))
+    K, batch, M = _matrices(K, 3, name, "intrinsics")
     _check_finite(M, batch, name, "finite intrinsics")
     for label, r in (("fx", 0), ("fy", 1)):
         hit = _first(~(M[:, r, r] > 0), batch)
@@ -124,16 +129,10 @@ def check_rigid_pose(T, name: str = "T", tol: float = 1e-4) -> np.ndarray:
     ``T_ref[1]``), the measured deviation and what was expected. Returns ``T`` as a float32
     NumPy array.
     """
-    T = np.asarray(T)
-    if T.ndim < 2 or T.shape[-2:] != (4, 4):
-        raise ValueError(f"{name}: got shape {T.shape}, expected [..., 4, 4] rigid transforms")
-    if not np.issubdtype(T.dtype, np.floating) and not np.issubdtype(T.dtype, np.integer):
-        raise ValueError(f"{name}: got dtype {T.dtype}, expected a real floating dtype")
+    T, batch, M = _matrices(T, 4, name, "rigid transforms")
     tol = float(tol)
     if not (np.isfinite(tol) and tol > 0):
         raise ValueError(f"tol: got {tol!r}, expected a positive tolerance")
-    batch = T.shape[:-2]
-    M = T.astype(np.float64).reshape((-1, 4, 4))
     _check_finite(M, batch, name, "a finite rigid transform")
     hit = _first(np.max(np.abs(M[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])), axis=-1) > 1e-6,
                  batch)

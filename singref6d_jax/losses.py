@@ -48,6 +48,7 @@ import jax
 import jax.numpy as jnp
 
 from singref6d_jax.geometry import backproject_depth
+from singref6d_jax.roi import luma
 
 __all__ = [
     "DepthLossConfig",
@@ -414,7 +415,12 @@ def _grey(image, shape, dtype):
         raise ValueError(f"image: got dtype {image.dtype}, expected uint8 (0..255) or "
                          "float (0..1)")
     if img.ndim == 4:
-        img = jnp.mean(img, axis=-1)
+        if img.shape[-1] == 3:
+            img = luma(img)
+        elif img.shape[-1] == 1:
+            img = img[..., 0]
+        else:
+            raise ValueError(f"image: got {img.shape[-1]} channels, expected 3 (RGB) or 1")
     return jax.lax.stop_gradient(img)
 
 
@@ -422,7 +428,7 @@ def edge_loss(pred, gt, valid, image, *, sigma: float = 1.0, obj_mask=None):
     """Edge-emphasised loss ``L_edge = 1/M sum exp(-sigma ||grad I||) ||grad pred - grad gt||^2``.
 
     ``grad`` is the forward difference (``d/du``, ``d/dv``) per pixel, ``||grad I||`` the
-    Euclidean gradient magnitude of the grey image (channel mean of ``image`` in ``[0, 1]``;
+    Euclidean gradient magnitude of the grey image (BT.601 luma of an RGB ``image`` in ``[0, 1]``, as everywhere in the package;
     uint8 images are divided by 255). Invariant to adding a constant to ``pred``.
 
     Sites: a site ``(i, j)`` uses the pixels ``(i, j)``, ``(i, j+1)``, ``(i+1, j)``, which

@@ -93,12 +93,13 @@ def sample_nearest(img, uu, vv):
 
 def luma(rgb) -> jax.Array:
     """ITU-R BT.601 luma ``0.299 R + 0.587 G + 0.114 B`` of ``rgb`` ``[..., 3]`` (the weights
-    of OpenCV's ``COLOR_RGB2GRAY``) as float32 ``[...]``, in the units of ``rgb`` (uint8 or
-    0..255 floats give 0..255; 0..1 floats give 0..1)."""
+    of OpenCV's ``COLOR_RGB2GRAY``) as ``[...]`` floats (float32, or the input's float dtype),
+    in the units of ``rgb`` (uint8 or 0..255 floats give 0..255; 0..1 floats give 0..1)."""
     x = jnp.asarray(rgb)
     if x.ndim < 1 or x.shape[-1] != 3:
         raise ValueError(f"rgb: got shape {tuple(x.shape)}, expected [..., 3] RGB")
-    x = x.astype(jnp.float32)
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.float32)
     return 0.299 * x[..., 0] + 0.587 * x[..., 1] + 0.114 * x[..., 2]
 
 

@@ -26,7 +26,9 @@ __all__ = ["write_bop_tree"]
 def write_bop_tree(root, scenes: Sequence[Sequence[Mapping[str, Any]]], *, hw: tuple[int, int],
                    models_info: Mapping[str, Any], K: Optional[np.ndarray] = None,
                    obj: str = "box", split: str = "test", depth_scale: float = 0.1,
-                   rgb_ext: str = ".png", visib_fract: float = 1.0):
+                   rgb_ext: str = ".png", visib_fract: float = 1.0, gray: bool = False,
+                   depth_ext: str = ".png", depth_float: bool = False,
+                   sensor: Optional[str] = None, cam_model: Optional[Mapping[str, Any]] = None):
     """Write a one-object BOP tree under ``root`` and return the ground truth.
 
     Args:
@@ -42,6 +44,12 @@ def write_bop_tree(root, scenes: Sequence[Sequence[Mapping[str, Any]]], *, hw: t
         and rendered as object 1 in every view.
       split: the split folder; depth_scale: BOP's per-image depth scale (mm per unit);
       rgb_ext: ``".png"`` or ``".jpg"``; visib_fract: the ``scene_gt_info`` visible fraction.
+      gray: write single-channel images to ``gray/`` (ITODD) instead of ``rgb/``.
+      depth_ext: ``".png"`` (uint16) or ``".tif"``; depth_float: write the depth as a float32
+        image (TIFF) instead of rounding it to uint16.
+      sensor: the BOP24 per-sensor layout (``scene_camera_{sensor}.json``,
+        ``rgb_{sensor}/``, ...); cam_model: a BOP24 camera entry written instead of
+        ``cam_K``.
 
     Returns ``(mesh, truth)``: the mesh in metres and ``{(scene_id, im_id): (T float64
     [4, 4] metres, RenderedView)}``.
@@ -54,10 +62,12 @@ def write_bop_tree(root, scenes: Sequence[Sequence[Mapping[str, Any]]], *, hw: t
     mm.vertices = mm.vertices * 1000.0
     mm.export(str(root / "models" / "obj_000001.ply"))
     (root / "models" / "models_info.json").write_text(json.dumps(models_info))
+    sfx = "" if sensor is None else f"_{sensor}"
+    img_dir, depth_dir, mask_dir = ("gray" if gray else "rgb") + sfx, "depth" + sfx, "mask_visib" + sfx
     truth = {}
     for s, views in enumerate(scenes, start=1):
         sd = root / split / f"{s:06d}"
-        for sub in ("rgb", "depth", "mask_visib"):
+        for sub in (img_dir, depth_dir, mask_dir):
             os.makedirs(sd / sub)
         cams, gts, infos = {}, {}, {}
         for im, view in enumerate(views):
@@ -66,24 +76,30 @@ def write_bop_tree(root, scenes: Sequence[Sequence[Mapping[str, Any]]], *, hw: t
             T = np.asarray(T_given, np.float64)
             opts.setdefault("seed", 10 * s + im)
             v = synth.render(mesh, T_given, K, hw, **opts)
-            _write(sd / "rgb" / f"{im:06d}{rgb_ext}", cv2.cvtColor(v.rgb, cv2.COLOR_RGB2BGR))
-            _write(sd / "depth" / f"{im:06d}.png",
-                   np.round(v.depth * 1000.0 / depth_scale).astype(np.uint16))
-            _write(sd / "mask_visib" / f"{im:06d}_000000.png", v.mask.astype(np.uint8) * 255)
-            cams[str(im)] = {"cam_K": K.astype(float).reshape(-1).tolist(),
-                             "depth_scale": depth_scale}
+            img = (cv2.cvtColor(v.rgb, cv2.COLOR_RGB2GRAY) if gray
+                   else cv2.cvtColor(v.rgb, cv2.COLOR_RGB2BGR))
+            _write(sd / img_dir / f"{im:06d}{rgb_ext}", img)
+            raw = v.depth * 1000.0 / depth_scale
+            raw = raw.astype(np.float32) if depth_float else np.round(raw).astype(np.uint16)
+            _write(sd / depth_dir / f"{im:06d}{depth_ext}", raw)
+            _write(sd / mask_dir / f"{im:06d}_000000.png", v.mask.astype(np.uint8) * 255)
+            cams[str(im)] = {"depth_scale": depth_scale}
+            if cam_model is None:
+                cams[str(im)]["cam_K"] = K.astype(float).reshape(-1).tolist()
+            else:
+                cams[str(im)]["cam_model"] = dict(cam_model)
             gts[str(im)] = [{"obj_id": 1, "cam_R_m2c": T[:3, :3].reshape(-1).tolist(),
                              "cam_t_m2c": (T[:3, 3] * 1000.0).tolist()}]
             infos[str(im)] = [{"bbox_visib": [0, 0, 1, 1], "visib_fract": visib_fract,
                                "px_count_visib": int(v.mask.sum())}]
             truth[(s, im)] = (T, v)
-        (sd / "scene_camera.json").write_text(json.dumps(cams))
-        (sd / "scene_gt.json").write_text(json.dumps(gts))
-        (sd / "scene_gt_info.json").write_text(json.dumps(infos))
+        (sd / f"scene_camera{sfx}.json").write_text(json.dumps(cams))
+        (sd / f"scene_gt{sfx}.json").write_text(json.dumps(gts))
+        (sd / f"scene_gt_info{sfx}.json").write_text(json.dumps(infos))
     return mesh, truth
 
 
 def _write(path: Path, img: np.ndarray) -> None:
     if not cv2.imwrite(str(path), img):
         raise OSError(f"{path}: cv2.imwrite failed (expected a writable folder and a "
-                      ".png / .jpg name)")
+                      ".png / .jpg / .tif name)")

@@ -20,6 +20,7 @@ from singref6d_jax.data.clearpose import ClearPoseDataset
 from singref6d_jax.data.nocs import REAL275_K, NOCSDataset
 from singref6d_jax.data.pairs import (BIN_EDGES, build_pairs, load_pairs, save_pairs,
                                       viewpoint_bin)
+from testing.writers import write_bop_tree
 
 HW = (40, 56)
 K = synth.default_intrinsics(HW)
@@ -42,17 +43,9 @@ def _write_rgb(path, rgb):
 # --------------------------------------------------------------------------- BOP tree
 def write_bop(root, n_scenes=2, n_ims=2, depth_scale=0.1, ext=".png", *, split="test",
               gray=False, depth_ext=".png", depth_float=False, sensor=None, cam_model=None):
-    """Toyota-Light-like tree: obj 1 (box) in every image; returns the ground truth.
-
-    Variants: ``gray`` writes single-channel images to ``gray/`` (ITODD); ``depth_ext``
-    ``.tif`` with ``depth_float`` a float32 TIFF; ``sensor`` the BOP24 per-sensor layout
-    (``scene_camera_{sensor}.json``, ``rgb_{sensor}/``, ...); ``cam_model`` a BOP24 camera
-    entry written instead of ``cam_K``."""
-    mesh = synth.make_object("box")
-    os.makedirs(root / "models")
-    mm = mesh.copy()
-    mm.vertices = mm.vertices * 1000.0
-    mm.export(str(root / "models" / "obj_000001.ply"))
+    """Toyota-Light-like tree (:func:`testing.writers.write_bop_tree`): obj 1 (box) in every
+    image, with a discrete symmetry (offset in mm) and a second object's continuous symmetry
+    in ``models_info.json``; returns ``(mesh, truth)``. The variants are the writer's."""
     sym = np.eye(4)
     sym[:3, :3] = Rotation.from_rotvec([0, 0, np.pi]).as_matrix()
     sym[:3, 3] = [0.0, 0.0, 5.0]                                  # mm, to test conversion
@@ -60,45 +53,12 @@ def write_bop(root, n_scenes=2, n_ims=2, depth_scale=0.1, ext=".png", *, split="
                   [sym.reshape(-1).tolist()]},
             "2": {"diameter": 80.0, "symmetries_continuous":
                   [{"axis": [0, 0, 1], "offset": [0, 0, 10.0]}]}}
-    (root / "models" / "models_info.json").write_text(json.dumps(info))
-    sfx = "" if sensor is None else f"_{sensor}"
-    img_dir = ("gray" if gray else "rgb") + sfx
-    truth = {}
-    for s in range(1, n_scenes + 1):
-        sd = root / split / f"{s:06d}"
-        for sub in (img_dir, "depth" + sfx, "mask_visib" + sfx):
-            os.makedirs(sd / sub)
-        cams, gts, infos = {}, {}, {}
-        for im in range(n_ims):
-            T = _pose(10 * s + im)
-            v = _render(mesh, T, seed=s * 7 + im)
-            if gray:
-                g = cv2.cvtColor(v.rgb, cv2.COLOR_RGB2GRAY)
-                assert g.ndim == 2
-                assert cv2.imwrite(str(sd / img_dir / f"{im:06d}{ext}"), g)
-            else:
-                _write_rgb(sd / img_dir / f"{im:06d}{ext}", v.rgb)
-            if depth_float:
-                raw = (v.depth * 1000.0 / depth_scale).astype(np.float32)
-            else:
-                raw = np.round(v.depth * 1000.0 / depth_scale).astype(np.uint16)
-            assert cv2.imwrite(str(sd / ("depth" + sfx) / f"{im:06d}{depth_ext}"), raw)
-            assert cv2.imwrite(str(sd / ("mask_visib" + sfx) / f"{im:06d}_000000.png"),
-                               v.mask.astype(np.uint8) * 255)
-            cams[str(im)] = {"depth_scale": depth_scale}
-            if cam_model is None:
-                cams[str(im)]["cam_K"] = K.astype(float).reshape(-1).tolist()
-            else:
-                cams[str(im)]["cam_model"] = cam_model
-            gts[str(im)] = [{"obj_id": 1, "cam_R_m2c": T[:3, :3].reshape(-1).tolist(),
-                             "cam_t_m2c": (T[:3, 3] * 1000.0).tolist()}]
-            infos[str(im)] = [{"bbox_visib": [0, 0, 1, 1], "visib_fract": 0.9,
-                               "px_count_visib": int(v.mask.sum())}]
-            truth[(s, im)] = (T, v)
-        (sd / f"scene_camera{sfx}.json").write_text(json.dumps(cams))
-        (sd / f"scene_gt{sfx}.json").write_text(json.dumps(gts))
-        (sd / f"scene_gt_info{sfx}.json").write_text(json.dumps(infos))
-    return mesh, truth
+    scenes = [[{"T": _pose(10 * s + im), "background": "plain", "seed": s * 7 + im}
+               for im in range(n_ims)] for s in range(1, n_scenes + 1)]
+    return write_bop_tree(root, scenes, hw=HW, K=K, models_info=info, split=split,
+                          depth_scale=depth_scale, rgb_ext=ext, visib_fract=0.9, gray=gray,
+                          depth_ext=depth_ext, depth_float=depth_float, sensor=sensor,
+                          cam_model=cam_model)
 
 
 def test_bop_roundtrip(tmp_path):

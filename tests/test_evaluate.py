@@ -23,6 +23,7 @@ from singref6d_jax.evaluate.pairs import _unit_axis
 from singref6d_jax.metrics.pose import EvalModel, rotation_error_rad
 from singref6d_jax.pipeline import PipelineConfig, infer
 from singref6d_jax.status import NO_CONSENSUS, OK, STATUS_NAMES
+from testing.writers import write_bop_tree
 
 HW = (160, 208)
 BATCH = 3
@@ -250,42 +251,15 @@ def test_viewpoint_gap_preset(tmp_path):
 def _write_bop(root, hw=HW):
     """Two scenes (different background and brightness, as Toyota-Light's lighting) with
     two views each of obj 1 (the synthetic box, exported in mm) with a 180-degree
-    symmetry about z in models_info."""
-    mesh = synth.make_object("box")
-    K = synth.default_intrinsics(hw)
-    os.makedirs(root / "models")
-    mm = mesh.copy()
-    mm.vertices = mm.vertices * 1000.0
-    mm.export(str(root / "models" / "obj_000001.ply"))
+    symmetry about z in models_info; returns ``{(scene, im): T_m2c float64}``."""
     sym = np.eye(4)
     sym[:3, :3] = Rotation.from_rotvec([0, 0, math.pi]).as_matrix()
     info = {"1": {"diameter": 155.0, "symmetries_discrete": [sym.reshape(-1).tolist()]}}
-    (root / "models" / "models_info.json").write_text(json.dumps(info))
-    truth = {}
-    for s, (bg, gain) in enumerate((("grass", 1.0), ("brick", 0.8)), start=1):
-        sd = root / "test" / f"{s:06d}"
-        for sub in ("rgb", "depth", "mask_visib"):
-            os.makedirs(sd / sub)
-        cams, gts, infos = {}, {}, {}
-        for im in range(2):
-            T = synth.look_at_pose(0.45, 30.0 + 8 * s + 5 * im, 35.0 - 4 * im, 3.0 * s)
-            v = synth.render(mesh, T, K, hw, background=bg, gain=gain, seed=10 * s + im)
-            assert cv2.imwrite(str(sd / "rgb" / f"{im:06d}.png"),
-                               cv2.cvtColor(v.rgb, cv2.COLOR_RGB2BGR))
-            assert cv2.imwrite(str(sd / "depth" / f"{im:06d}.png"),
-                               np.round(v.depth * 1000.0 / 0.1).astype(np.uint16))
-            assert cv2.imwrite(str(sd / "mask_visib" / f"{im:06d}_000000.png"),
-                               v.mask.astype(np.uint8) * 255)
-            cams[str(im)] = {"cam_K": K.astype(float).reshape(-1).tolist(), "depth_scale": 0.1}
-            T64 = np.asarray(T, np.float64)
-            gts[str(im)] = [{"obj_id": 1, "cam_R_m2c": T64[:3, :3].reshape(-1).tolist(),
-                             "cam_t_m2c": (T64[:3, 3] * 1000.0).tolist()}]
-            infos[str(im)] = [{"visib_fract": 1.0, "bbox_visib": [0, 0, 1, 1]}]
-            truth[(s, im)] = T64
-        (sd / "scene_camera.json").write_text(json.dumps(cams))
-        (sd / "scene_gt.json").write_text(json.dumps(gts))
-        (sd / "scene_gt_info.json").write_text(json.dumps(infos))
-    return truth
+    scenes = [[{"T": synth.look_at_pose(0.45, 30.0 + 8 * s + 5 * im, 35.0 - 4 * im, 3.0 * s),
+                "background": bg, "gain": gain} for im in range(2)]
+              for s, (bg, gain) in enumerate((("grass", 1.0), ("brick", 0.8)), start=1)]
+    _, truth = write_bop_tree(root, scenes, hw=hw, models_info=info)
+    return {k: T for k, (T, _) in truth.items()}
 
 
 def test_bop_tree_run_and_stale_pair_list(tmp_path):

@@ -574,7 +574,7 @@ def _silhouette_case():
 def np_edge_sites(p, g, valid, obj, img, sigma=1.0):
     """The documented silhouette rule, transcribed: stencil pixels all valid, at least
     one in the object."""
-    grey = img.astype(np.float64).mean(-1)
+    grey = img.astype(np.float64) @ np.array([0.299, 0.587, 0.114])   # BT.601 luma
     e = p.astype(np.float64) - g
     acc, cnt = 0.0, 0
     B, H, W = p.shape

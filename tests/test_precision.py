@@ -17,6 +17,7 @@ from singref6d_jax import precision
 from singref6d_jax.convert.depth import convert_file
 from singref6d_jax.convert.loftr import convert_checkpoint
 from singref6d_jax.models.loftr import load as load_loftr
+from testing.configs import TINY_DAV2
 from testing.problems import pair_batch
 from testing.references import kornia_loftr, kornia_loftr_config, official_dav2
 from singref6d_jax.models import depth_anything as da
@@ -277,8 +278,7 @@ def test_fused_gpu_attention_equals_the_cpu_path(monkeypatch):
     """The GPU attention (one ``jax.nn.dot_product_attention`` call; XLA's implementation
     on this CPU) computes the same depth as the chunked CPU path, f32 and bf16."""
     from singref6d_jax.models import dinov2
-    cfg = da.get_config("vits", metric=True, max_depth=10.0, depth=4, layer_idx=(0, 1, 2, 3),
-                        embed_dim=48, num_heads=2, features=16, out_channels=(8, 16, 32, 48))
+    cfg = TINY_DAV2
     p = da.init(jax.random.key(0), cfg)
     x = jax.random.normal(jax.random.key(1), (2, 56, 84, 3))
     for dt in ("float32", "bfloat16"):

@@ -663,16 +663,11 @@ def test_script_help_lists_flags():
 # ------------------------------------------------------------------ the real depth model
 def test_real_singref_depth_trains_only_the_scalers():
     """The trainer with SingRefDepth (DAv2 + token scalers, a tiny random config)."""
-    from singref6d_jax.models import depth_anything as dav2
     from singref6d_jax.models import singref_depth as sd
-    from singref6d_jax.models.token_scaler import TokenScalerConfig
     from singref6d_jax.train import singref_model
+    from testing.configs import TINY_DAV2, TINY_SCALER
 
-    dcfg = dav2.get_config("vits", metric=True, max_depth=19.0, embed_dim=32, depth=4,
-                           num_heads=2, layer_idx=(0, 1, 2, 3), features=16,
-                           out_channels=(8, 16, 32, 32))
-    mcfg = sd.SingRefDepthConfig(depth=dcfg, scaler=TokenScalerConfig(
-        token_dim=16, attn_heads=2, attn_hidden=8, incep_hidden=8))
+    mcfg = sd.SingRefDepthConfig(depth=TINY_DAV2, scaler=TINY_SCALER)
     spec = singref_model(mcfg, jax.random.PRNGKey(0), input_size=28)
     init = jax.tree.map(np.asarray, spec.params)
     ds = synthetic_depth_dataset("all", n_scenes=2, frames_per_scene=3, hw=(28, 42))

@@ -17,7 +17,7 @@ from singref6d_jax import precision
 from singref6d_jax.convert.depth import convert_file
 from singref6d_jax.convert.loftr import convert_checkpoint
 from singref6d_jax.models.loftr import load as load_loftr
-from testing.configs import TINY_DAV2
+from testing.configs import SMALL_LOFTR, TINY_DAV2
 from testing.problems import pair_batch
 from testing.references import kornia_loftr, kornia_loftr_config, official_dav2
 from singref6d_jax.models import depth_anything as da
@@ -161,12 +161,21 @@ def dav2(tmp_path_factory):
     return m, params, cfg
 
 
-def test_dav2_bf16_deviation_within_autocast(dav2, cpu_strategy):
+@pytest.fixture(scope="module")
+def dav2_outputs(dav2):
+    """The photo, both torch outputs and our float32 output, computed once for every
+    CPU strategy (float32 does not depend on the strategy)."""
     m, params, cfg = dav2
     x = _normalized(_photo((266, 364)))                 # 19 x 26 patches, non-square
     t32, tbf = _torch_f32_and_autocast(m, x)
-    bcfg = cfg.replace(dtype="bfloat16")
     o32 = np.asarray(jax.jit(lambda p, x: da.apply(p, cfg, x))(params, jnp.asarray(x)))
+    return x, t32, tbf, o32
+
+
+def test_dav2_bf16_deviation_within_autocast(dav2, dav2_outputs, cpu_strategy):
+    _, params, cfg = dav2
+    x, t32, tbf, o32 = dav2_outputs
+    bcfg = cfg.replace(dtype="bfloat16")
     obf = np.asarray(jax.jit(lambda p, x: da.apply(p, bcfg, x))(params, jnp.asarray(x)))
     assert obf.dtype == np.float32 and np.isfinite(obf).all()
     # our float32 is the reference's float32 (the parity the rest of the suite proves)
@@ -174,18 +183,18 @@ def test_dav2_bf16_deviation_within_autocast(dav2, cpu_strategy):
     _assert_within_autocast(obf, o32, tbf, t32, f"DAv2 ({cpu_strategy})")
 
 
-def test_scaled_depth_bf16_deviation_within_autocast(dav2):
+def test_scaled_depth_bf16_deviation_within_autocast(dav2, dav2_outputs):
     """SingRefDepth (DAv2 + four token scalers + dynamic scale) in bf16: trained-looking
     scalers (zero-init layers perturbed) add no more error than autocast loses on DAv2."""
-    m, params, cfg = dav2
+    _, params, cfg = dav2
     dcfg = sd.SingRefDepthConfig(depth=cfg)
     p = sd.init(jax.random.key(0), dcfg, depth_params=params)
     leaves, tree = jax.tree_util.tree_flatten(p["scaler"])
     keys = jax.random.split(jax.random.key(1), len(leaves))
     p["scaler"] = jax.tree_util.tree_unflatten(
         tree, [l + 0.05 * jax.random.normal(k, l.shape) for l, k in zip(leaves, keys)])
-    x = jnp.asarray(_normalized(_photo((266, 364), "astronaut")))
-    t32, tbf = _torch_f32_and_autocast(m, x)
+    x, t32, tbf, _ = dav2_outputs
+    x = jnp.asarray(x)
     bcfg = dcfg.replace(depth=cfg.replace(dtype="bfloat16"))
     o32 = np.asarray(jax.jit(lambda p, x: sd.apply(p, dcfg, x))(p, x))
     obf = np.asarray(jax.jit(lambda p, x: sd.apply(p, bcfg, x))(p, x))
@@ -225,10 +234,12 @@ def _iou(a, b):
 @pytest.fixture(scope="module")
 def loftr_pair(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("loftr")
-    km = kornia_loftr(kornia_loftr_config(thr=0.0), seed=0)
+    # the reduced-width outdoor architecture (testing.configs.SMALL_LOFTR): kornia under
+    # bf16 autocast takes ~18 s on it on a CPU without bf16 units, ~10 minutes at full width
+    km = kornia_loftr(kornia_loftr_config(small=True, thr=0.0), seed=0)
     src = tmp / "outdoor_ds.ckpt"
     torch.save({"state_dict": {f"matcher.{k}": v for k, v in km.state_dict().items()}}, src)
-    convert_checkpoint(src, tmp / "loftr.npz")
+    convert_checkpoint(src, tmp / "loftr.npz", cfg=SMALL_LOFTR)
     params, cfg = load_loftr(tmp / "loftr.npz")
     # two framings of one photograph (a shift and a zoom), 256 x 320 gray
     import cv2
@@ -239,7 +250,10 @@ def loftr_pair(tmp_path_factory):
     return km, params, cfg, a, b
 
 
-def test_loftr_bf16_coarse_matches_within_autocast(loftr_pair, cpu_strategy):
+@pytest.fixture(scope="module")
+def loftr_coarse(loftr_pair):
+    """kornia's coarse match sets in float32 and under bf16 autocast, and ours in float32,
+    computed once for every CPU strategy."""
     km, params, cfg, a, b = loftr_pair
     cfg = dataclasses.replace(cfg, threshold=0.0, depth_fusion="none")
     ta = torch.from_numpy(a[None, None].astype(np.float32) / 255.0)
@@ -249,7 +263,12 @@ def test_loftr_bf16_coarse_matches_within_autocast(loftr_pair, cpu_strategy):
         with torch.autocast("cpu", dtype=torch.bfloat16):
             kbf = _coarse_pairs_kornia(km, ta, tb)
     ga, gb = jnp.asarray(a[None, ..., None]), jnp.asarray(b[None, ..., None])
-    o32 = _coarse_pairs_ours(params, cfg, ga, gb)
+    return cfg, ga, gb, k32, kbf, _coarse_pairs_ours(params, cfg, ga, gb)
+
+
+def test_loftr_bf16_coarse_matches_within_autocast(loftr_pair, loftr_coarse, cpu_strategy):
+    params = loftr_pair[1]
+    cfg, ga, gb, k32, kbf, o32 = loftr_coarse
     obf = _coarse_pairs_ours(params, dataclasses.replace(cfg, compute_dtype="bfloat16"), ga, gb)
     assert len(k32) >= 10 and len(o32) >= 10            # a threshold where matches exist
     assert _iou(o32, k32) > 0.95                         # our float32 = kornia's float32

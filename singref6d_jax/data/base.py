@@ -14,6 +14,7 @@ annotations, ...), and :class:`DepthDataset` reports the frames it skipped.
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Protocol, Sequence, Union
 
@@ -27,6 +28,7 @@ __all__ = [
     "Frame", "ObjectInfo", "FrameSource", "InMemorySource", "DepthDataset", "split_scenes",
     "build_frame",
     "read_rgb", "read_depth_raw", "read_mask", "require_file", "read_json_doc", "check_rotation",
+    "natural_key",
     "select_scenes",
     "D_MIN", "D_MAX",
 ]
@@ -436,3 +438,9 @@ class DepthDataset:
             obj |= m
         return {"rgb": f.rgb, "depth": depth, "valid": valid, "obj_mask": obj,
                 "K": np.asarray(f.K, np.float32)}
+
+
+def natural_key(name: str):
+    """Sort key that orders the digit runs of ``name`` by value (``scene_2`` before
+    ``scene_10``), for listing dataset folders."""
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]

@@ -31,8 +31,8 @@ import numpy as np
 
 from singref6d_jax.data.base import (DatasetError, Frame, FrameRecord, InstanceRecord,
                                      MissingFileError, ObjectInfo, build_frame,
-                                     check_rotation, read_depth_raw, read_mask, read_rgb,
-                                     require_file, select_scenes)
+                                     check_rotation, natural_key, read_depth_raw, read_mask,
+                                     read_rgb, require_file, select_scenes)
 
 __all__ = ["ClearPoseDataset", "load_clearpose_metadata"]
 
@@ -92,10 +92,10 @@ class ClearPoseDataset:
         self.root = os.fspath(root)
         require_file(self.root, "ClearPose root")
         found = []
-        for sd in sorted(os.listdir(self.root), key=_natural):
+        for sd in sorted(os.listdir(self.root), key=natural_key):
             p = os.path.join(self.root, sd)
             if os.path.isdir(p) and re.fullmatch(r"set\d+", sd):
-                for sc in sorted(os.listdir(p), key=_natural):
+                for sc in sorted(os.listdir(p), key=natural_key):
                     if os.path.isdir(os.path.join(p, sc)) and re.fullmatch(r"scene\d+", sc):
                         found.append(f"{sd}/{sc}")
         use = select_scenes(found, scenes, f"{self.root} (setK/sceneM)")
@@ -199,6 +199,3 @@ class ClearPoseDataset:
     def __len__(self) -> int:
         return len(self.records)
 
-
-def _natural(s: str):
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s)]

@@ -41,8 +41,8 @@ import numpy as np
 
 from singref6d_jax.data.base import (DatasetError, Frame, FrameRecord, InstanceRecord,
                                      MissingFileError, ObjectInfo, build_frame,
-                                     check_rotation, read_depth_raw, read_mask, read_rgb,
-                                     require_file, select_scenes)
+                                     check_rotation, natural_key, read_depth_raw, read_mask,
+                                     read_rgb, require_file, select_scenes)
 
 __all__ = ["NOCSDataset", "REAL275_K", "NOCS_CLASSES", "NOCS_SYMMETRIC_CLASSES",
            "parse_meta", "read_nocs_depth"]
@@ -119,7 +119,7 @@ class NOCSDataset:
         self.models_dir = (models_dir if models_dir is not None
                            else os.path.join(self.root, "obj_models", split))
         found = sorted((d for d in os.listdir(sdir) if os.path.isdir(os.path.join(sdir, d))),
-                       key=_natural)
+                       key=natural_key)
         use = select_scenes(found, scenes, sdir)
         self.obj_classes: dict[str, int] = {}
         self.counts = {"scenes": len(use), "frames": 0, "instances": 0,
@@ -266,6 +266,3 @@ class NOCSDataset:
     def __len__(self) -> int:
         return len(self.records)
 
-
-def _natural(s: str):
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", s)]

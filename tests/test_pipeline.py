@@ -142,16 +142,17 @@ def _crop_of(full, b, side, cfg):
 
 def test_learned_depth_runs_on_the_full_frame_then_crops(pairs, learned):
     """Depth is predicted on the whole frame (the paper's order) and then cropped: the crop
-    depth equals cropping ``predict_depth`` of the full frame exactly, and it changes when
-    pixels outside the crop change (the model sees the context)."""
+    depth equals cropping ``predict_depth`` of the full frame (to float32 rounding: the two
+    are separately compiled programs), and it changes when pixels outside the crop change
+    (the model sees the context; by far more than the rounding)."""
     params, cfg = learned
     b = _batch(pairs, depth=False)
     out = infer(params, b, cfg)
     dp = {"depth": params["depth"], "scaler": params["scaler"]}
     for side in ("query", "ref"):
         full = np.asarray(sd.predict_depth(dp, cfg.depth_model, b[f"{side}_rgb"]))
-        np.testing.assert_array_equal(np.asarray(out[f"depth_{side}"]),
-                                      _crop_of(full, b, side, cfg), err_msg=side)
+        np.testing.assert_allclose(np.asarray(out[f"depth_{side}"]),
+                                   _crop_of(full, b, side, cfg), rtol=2e-6, atol=0, err_msg=side)
     # repaint everything outside the query crop box: the crop's pixels are unchanged, its
     # depth is not
     box = np.asarray(out["box_query"])
@@ -184,7 +185,8 @@ def test_training_and_inference_share_the_depth_preprocessing(pairs, learned):
     full = np.asarray(spec.apply(spec_params, b["query_rgb"]))
     assert full.shape == b["query_rgb"].shape[:3]
     out = infer(params, b, cfg)
-    np.testing.assert_array_equal(np.asarray(out["depth_query"]), _crop_of(full, b, "query", cfg))
+    np.testing.assert_allclose(np.asarray(out["depth_query"]), _crop_of(full, b, "query", cfg),
+                               rtol=2e-6, atol=0)          # two programs: float32 rounding
 
 
 def test_query_and_reference_of_different_sizes_compile_once(learned):

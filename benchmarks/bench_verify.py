@@ -1,6 +1,7 @@
 """Per-pair cost of the verified pose stage: match-only RANSAC, + dense verification,
-+ geometric hypotheses, side by side with Open3D's correspondence RANSAC + point-to-point
-ICP (the closest reference: hypotheses from matches, refined on the dense clouds).
++ geometric hypotheses, + the local search around the best candidates, side by side with
+Open3D's correspondence RANSAC + point-to-point ICP (the closest reference: hypotheses from
+matches, refined on the dense clouds).
 
 Inputs are real pipeline inputs: synthetic viewpoint-gap pairs (oracle depth) cropped to
 256x256 and matched with SIFT by ``infer`` itself; every variant solves the same padded
@@ -77,8 +78,9 @@ def main(argv=None):
         return lambda: jax.block_until_ready(f(*args))
 
     rows = {"match-only RANSAC": variant(None),
-            "+ dense verification": variant(VerifyConfig(geometric=0)),
-            "+ geometric hypotheses (default)": variant(VerifyConfig())}
+            "+ dense verification": variant(VerifyConfig(geometric=0, perturb_top=0)),
+            "+ geometric hypotheses": variant(VerifyConfig(perturb_top=0)),
+            "+ local search (the default)": variant(VerifyConfig())}
     res = {k: _median(fn, a.repeats) / a.pairs * 1e3 for k, fn in rows.items()}
 
     try:

@@ -262,11 +262,17 @@ class Verifier(NamedTuple):
       object point clouds), or ``None``.
     strong: ``[K] -> bool`` on the confidence: high enough to accept a candidate that has
       too little match support (used for ``hypotheses`` when matches are too few).
+    perturb: optional ``perturb(T [n, 4, 4]) -> [m, 4, 4]``: a local search around the
+      ``perturb_top`` best candidates (after the first ranking; e.g. small rotations, each
+      re-aligned by ICP). Its poses join the pool and are scored like the others.
+    perturb_top: how many of the best candidates ``perturb`` receives (0 = no local search).
     """
     score: Callable
     refine: Callable
     hypotheses: Optional[jax.Array]
     strong: Callable
+    perturb: Optional[Callable] = None
+    perturb_top: int = 0
 
 
 def _msac_hypotheses(key, src, dst, valid, valid_s, cfg: RansacConfig):
@@ -356,16 +362,32 @@ def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig,
             cand_ok = jnp.concatenate([cand_ok, jnp.ones((G,), bool)])
         Tr = verify.refine(Tk)                    # [K', 4, 4], K' a multiple of K
         Tk, cand_ok = Tr, jnp.tile(cand_ok, Tr.shape[0] // Tk.shape[0])
-        cand_ok = cand_ok & jnp.all(jnp.isfinite(Tk), (-2, -1))
-        inl_k = valid[None] & (_residuals_sq(Tk, src[None], dst[None]) < th2)   # [K, N]
-        num_k = jnp.sum(inl_k, -1).astype(jnp.int32)
-        rank, conf_k, acc_k = verify.score(Tk, num_k / nv)
-        support_k = supported(num_k)
-        spans_k = jax.vmap(lambda i: span_ratio(src, i, valid))(inl_k) >= cfg.min_span
-        strong_k = verify.strong(conf_k) & acc_k
-        # candidates that pass every acceptance test rank above all others
-        passes = acc_k & ((support_k & spans_k) | strong_k)
-        best = jnp.argmax(jnp.where(cand_ok, rank + 4.0 * passes, -jnp.inf))
+
+        def evaluate(Tk, cand_ok):
+            cand_ok = cand_ok & jnp.all(jnp.isfinite(Tk), (-2, -1))
+            inl_k = valid[None] & (_residuals_sq(Tk, src[None], dst[None]) < th2)   # [K, N]
+            num_k = jnp.sum(inl_k, -1).astype(jnp.int32)
+            rank, conf_k, acc_k = verify.score(Tk, num_k / nv)
+            support_k = supported(num_k)
+            spans_k = jax.vmap(lambda i: span_ratio(src, i, valid))(inl_k) >= cfg.min_span
+            strong_k = verify.strong(conf_k) & acc_k
+            # candidates that pass every acceptance test rank above all others
+            passes = acc_k & ((support_k & spans_k) | strong_k)
+            order = jnp.where(cand_ok, rank + 4.0 * passes, -jnp.inf)
+            return (Tk, cand_ok, inl_k, num_k, order, conf_k, acc_k, support_k, spans_k,
+                    strong_k)
+
+        pool = evaluate(Tk, cand_ok)
+        if verify.perturb is not None and verify.perturb_top > 0:
+            # local search around the best candidates: its poses join the pool
+            n_top = min(verify.perturb_top, pool[0].shape[0])
+            top_o, top_i = jax.lax.top_k(pool[4], n_top)
+            Tp = verify.perturb(pool[0][top_i])
+            reps = Tp.shape[0] // n_top
+            more = evaluate(Tp, jnp.repeat(jnp.isfinite(top_o), reps))
+            pool = tuple(jnp.concatenate([a, b], 0) for a, b in zip(pool, more))
+        Tk, cand_ok, inl_k, num_k, order, conf_k, acc_k, support_k, spans_k, strong_k = pool
+        best = jnp.argmax(order)
         T, inliers, num = Tk[best], inl_k[best], num_k[best]
         support, spans = support_k[best] & cand_ok[best], spans_k[best]
         dense_ok, strong = acc_k[best], strong_k[best] & cand_ok[best]
@@ -400,7 +422,8 @@ def ransac(key: jax.Array, src: jax.Array, dst: jax.Array, valid: jax.Array | No
       verify: optional :class:`Verifier` (unbatched inputs only; ``vmap`` the caller): all
         hypotheses are ranked by ``verify.score``, the ``cfg.top_k`` best are refined on
         their match inliers, joined by ``verify.hypotheses``, refined by ``verify.refine``
-        and ranked again; the winner must pass the dense check (status
+        and ranked again; with ``verify.perturb`` the ``verify.perturb_top`` best are
+        perturbed and the copies join the pool; the winner must pass the dense check (status
         ``rejected_by_verification`` otherwise).
     Returns:
       :class:`PoseResult`. Deterministic for a given key. A pose is valid only with enough

@@ -25,6 +25,13 @@ aligned and a few coarse ICP steps, ranked by the shape part of the score; the b
 refined by trimmed point-to-point ICP. They let a pair with too few correct matches still
 get a pose, which must then pass the stricter ``strong_score``.
 
+A local search finishes the ranking (:func:`perturbation_rotations`): the best few
+candidates are turned by small rotations (about each axis of the reference camera through
+the reference object's centroid, both signs, a few angles) and each is re-aligned by ICP.
+ICP from a grid rotation stops in the basin it started in, often 5-15 degrees off, where
+the texture does not agree yet; the perturbed copies reach the neighbouring basins, and the
+dense score (now with the texture) picks among them.
+
 Everything is static-shaped and unbatched (``vmap`` for batches), jit-compiled with the
 rest of the pose stage. Used through :func:`make_verifier` by
 :func:`singref6d_jax.correspondence.pose_from_matches`.
@@ -45,7 +52,7 @@ from singref6d_jax.pose import Verifier, weighted_procrustes
 from singref6d_jax.roi import sample_nearest
 
 __all__ = ["VerifyConfig", "View", "object_points", "consistency", "rotation_grid",
-           "geometric_hypotheses", "icp", "make_verifier"]
+           "perturbation_rotations", "geometric_hypotheses", "icp", "make_verifier"]
 
 
 @dataclass(frozen=True)
@@ -75,13 +82,24 @@ class VerifyConfig:
     icp_iters: ICP iterations on every candidate (0 = none, the default: measured on the
       viewpoint-gap preset it did not raise AR); the unrefined candidates stay in the pool,
       so refinement can only add options.
+    perturb_top: local search: this many of the best candidates (after the first ranking)
+      are perturbed (0 = no local search).
+    perturb_angles: the perturbation angles (degrees, each > 0): every candidate is turned
+      by each angle about each axis of the reference camera, both signs, through the
+      reference object's centroid (``6 * len(perturb_angles)`` copies), then re-aligned by
+      ``perturb_icp_iters`` ICP iterations; the copies join the candidate pool.
+    perturb_icp_iters: ICP iterations on each perturbed copy.
+
+    The defaults of ``min_score``, ``strong_score`` and the local search were chosen on the
+    viewpoint-gap preset (``benchmarks/RESULTS.md``, issue #13) as the largest AR at large
+    gaps with at most 2 % false-valid poses.
     """
     num_points: int = 256
     depth_tolerance: float = 0.03
     min_tolerance: float = 0.002
     violation_weight: float = 1.0
-    min_score: float = 0.1
-    strong_score: float = 0.3
+    min_score: float = 0.12
+    strong_score: float = 0.25
     match_weight: float = 0.25
     photometric: bool = True
     blur: int = 5
@@ -90,6 +108,9 @@ class VerifyConfig:
     geometric_keep: int = 32
     geometric_icp_iters: int = 10
     icp_iters: int = 0
+    perturb_top: int = 8
+    perturb_angles: tuple = (5.0, 10.0, 20.0)
+    perturb_icp_iters: int = 5
 
     def __post_init__(self):
         if self.num_points < 8:
@@ -106,6 +127,18 @@ class VerifyConfig:
         if self.geometric and not 1 <= self.geometric_keep <= self.geometric:
             raise ValueError(f"geometric_keep: got {self.geometric_keep}, expected 1.."
                              f"{self.geometric}")
+        if self.perturb_top < 0 or self.perturb_icp_iters < 0:
+            raise ValueError(f"perturb_top / perturb_icp_iters: got {self.perturb_top} / "
+                             f"{self.perturb_icp_iters}, expected >= 0")
+        angles = self.perturb_angles
+        if (not isinstance(angles, tuple)
+                or not all(isinstance(a, (int, float)) and 0 < a < 180 for a in angles)):
+            raise ValueError(f"perturb_angles: got {angles!r}, expected a tuple of angles in "
+                             "degrees in (0, 180)")
+        if self.perturb_top and not angles:
+            raise ValueError("perturb_angles: got (), expected at least one angle with "
+                             f"perturb_top={self.perturb_top} (perturb_top=0 turns the local "
+                             "search off)")
 
 
 class View(NamedTuple):
@@ -205,6 +238,23 @@ def rotation_grid(n: int) -> np.ndarray:
     return rot.reshape(n, 3, 3).astype(np.float32)
 
 
+@lru_cache(maxsize=None)
+def perturbation_rotations(angles: tuple) -> np.ndarray:
+    """``[6 * len(angles), 3, 3]`` float32 rotations by each angle (degrees) about the x, y
+    and z axes, both signs (the local search of :class:`VerifyConfig`)."""
+    out = []
+    for a in angles:
+        for axis in range(3):
+            for sign in (1.0, -1.0):
+                th = np.radians(a) * sign
+                c, s = np.cos(th), np.sin(th)
+                i, j = (axis + 1) % 3, (axis + 2) % 3
+                R = np.eye(3)
+                R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+                out.append(R)
+    return np.asarray(out, np.float32).reshape(-1, 3, 3)
+
+
 def icp(T, src, ok_s, dst, ok_d, *, iters: int, max_dist):
     """Trimmed point-to-point ICP of ``src`` onto ``dst`` (``[M, 3]`` each) from each of
     ``T`` ``[K, 4, 4]``; pairs farther than ``max_dist`` are dropped. Returns ``[K, 4, 4]``."""
@@ -293,6 +343,17 @@ def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig) -> Verifie
         Ti = icp(T, q.pts, q.ok, r.pts, r.ok, iters=cfg.icp_iters, max_dist=3.0 * tol)
         return jnp.concatenate([T, Ti], 0)
 
+    def perturb(T):
+        # [n, 4, 4] -> [n * P, 4, 4], the P copies of each candidate contiguous
+        R = jnp.asarray(perturbation_rotations(cfg.perturb_angles))          # [P, 3, 3]
+        c = jnp.sum(jnp.where(r.ok[:, None], r.pts, 0.0), 0) / jnp.maximum(jnp.sum(r.ok), 1)
+        D = se3(R, c[None] - jnp.einsum("pij,j->pi", R, c))     # turn about the centroid
+        Tp = jnp.einsum("pij,njk->npik", D, T).reshape(-1, 4, 4)
+        return icp(Tp, q.pts, q.ok, r.pts, r.ok, iters=cfg.perturb_icp_iters,
+                   max_dist=3.0 * tol)
+
     hyp = geometric_hypotheses(q, r, tol, cfg) if cfg.geometric else None
     return Verifier(score=score, refine=refine, hypotheses=hyp,
-                    strong=lambda c: c >= cfg.strong_score)
+                    strong=lambda c: c >= cfg.strong_score,
+                    perturb=perturb if cfg.perturb_top else None,
+                    perturb_top=cfg.perturb_top)

@@ -10,7 +10,7 @@ from singref6d_jax.data.synthetic import make_pair
 from singref6d_jax.geometry import rotation_error, transform_points
 from singref6d_jax.roi import luma
 from singref6d_jax.verify import (VerifyConfig, View, consistency, make_verifier, object_points,
-                                  rotation_grid)
+                                  perturbation_rotations, rotation_grid)
 
 HW = (120, 160)
 
@@ -141,9 +141,11 @@ def test_verification_rejects_when_no_hypothesis_fits(pair):
 
 def test_geometric_hypotheses_and_icp_recover_a_pose_without_matches(pair):
     """No correspondences at all: the rotation grid + ICP, ranked densely, still find the
-    pose; without match support it is accepted only above ``strong_score``."""
+    pose; without match support it is accepted only above ``strong_score``. (The local
+    search is off here, so that the candidates are the hypotheses alone.)"""
     vq, vr = _views(pair)
-    cfg = VerifyConfig(geometric=1024, geometric_keep=32, geometric_icp_iters=10)
+    cfg = VerifyConfig(geometric=1024, geometric_keep=32, geometric_icp_iters=10,
+                       perturb_top=0)
     ver = make_verifier(jax.random.PRNGKey(1), vq, vr, cfg)
     assert ver.hypotheses.shape == (32, 4, 4)
     gt = jnp.asarray(pair.T_q2r)
@@ -159,7 +161,7 @@ def test_geometric_hypotheses_and_icp_recover_a_pose_without_matches(pair):
     else:                                               # too weak to stand without matches
         assert not bool(res.valid) and int(res.status) == status.TOO_FEW_MATCHES
     strong = VerifyConfig(geometric=1024, geometric_keep=32, min_score=0.5 * conf.max(),
-                          strong_score=0.9 * conf.max())
+                          strong_score=0.9 * conf.max(), perturb_top=0)
     res = pose.ransac(jax.random.PRNGKey(0), src, src, jnp.zeros(16, bool),
                       verify=make_verifier(jax.random.PRNGKey(1), vq, vr, strong))
     assert bool(res.valid) and int(res.status) == status.OK
@@ -184,3 +186,55 @@ def test_verified_ransac_one_trace_and_never_nan(pair):
     for r in (a, b):
         assert np.all(np.isfinite(np.asarray(r.T))) and np.isfinite(float(r.confidence))
     assert not bool(b.valid)
+
+
+def test_perturbation_rotations_are_the_stated_turns():
+    R = perturbation_rotations((5.0, 20.0))
+    assert R.shape == (12, 3, 3) and R.dtype == np.float32
+    np.testing.assert_allclose(np.einsum("pji,pjk->pik", R, R), np.broadcast_to(np.eye(3), R.shape),
+                               atol=1e-6)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-6)
+    rv = Rotation.from_matrix(R.astype(np.float64)).as_rotvec(degrees=True)    # [12, 3]
+    np.testing.assert_allclose(np.linalg.norm(rv, axis=1), [5.0] * 6 + [20.0] * 6, atol=1e-4)
+    # each turn is about one coordinate axis, and every axis comes with both signs
+    axis = np.argmax(np.abs(rv), 1)
+    assert np.all(np.abs(rv).max(1) == pytest.approx(np.linalg.norm(rv, axis=1)))
+    for a in (5.0, 20.0):
+        for ax in range(3):
+            signs = np.sign(rv[(axis == ax) & np.isclose(np.linalg.norm(rv, axis=1), a), ax])
+            assert sorted(signs) == [-1.0, 1.0]
+
+
+@pytest.mark.parametrize("kw", [dict(perturb_top=-1), dict(perturb_icp_iters=-1),
+                                dict(perturb_angles=(0.0,)), dict(perturb_angles=(5.0, 200.0)),
+                                dict(perturb_angles=[5.0]), dict(perturb_angles=())])
+def test_verify_config_rejects_bad_local_search(kw):
+    with pytest.raises(ValueError, match="perturb"):
+        VerifyConfig(**kw)
+    VerifyConfig(perturb_top=0, perturb_angles=())          # off: no angles needed
+
+
+def test_local_search_recovers_a_pose_turned_off_by_twelve_degrees(pair):
+    """A candidate 12° off (ICP from a grid rotation stops in such a basin): among its
+    perturbed, ICP-re-aligned copies the best-scored one is closer to the truth and scores
+    higher than the candidate itself."""
+    vq, vr = _views(pair)
+    ver = make_verifier(jax.random.PRNGKey(0), vq, vr, VerifyConfig(geometric=0))
+    assert ver.perturb is not None and ver.perturb_top == VerifyConfig().perturb_top
+    T = np.asarray(pair.T_q2r, np.float64)
+    c = (T[:3, :3] @ pair.query.T_m2c[:3, 3] + T[:3, 3])     # object centre, reference camera
+    off = np.eye(4)
+    off[:3, :3] = Rotation.from_rotvec(np.deg2rad(12.0) * np.array([0.0, 0.6, 0.8])).as_matrix()
+    off[:3, 3] = c - off[:3, :3] @ c
+    T_off = jnp.asarray((off @ T)[None], jnp.float32)
+    gt = jnp.asarray(pair.T_q2r)
+    Tp = ver.perturb(T_off)
+    assert Tp.shape == (6 * len(VerifyConfig().perturb_angles), 4, 4)
+    assert np.all(np.isfinite(np.asarray(Tp)))
+    _, c0, _ = ver.score(T_off, jnp.zeros(1))
+    _, cp, _ = ver.score(Tp, jnp.zeros(Tp.shape[0]))
+    best = int(np.argmax(np.asarray(cp)))
+    e0 = float(jnp.rad2deg(rotation_error(T_off[0], gt)))
+    eb = float(jnp.rad2deg(rotation_error(Tp[best], gt)))
+    assert e0 == pytest.approx(12.0, abs=0.1)
+    assert eb < 6.0 and float(cp[best]) > float(c0[0])

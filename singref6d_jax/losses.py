@@ -428,8 +428,9 @@ def edge_loss(pred, gt, valid, image, *, sigma: float = 1.0, obj_mask=None):
     """Edge-emphasised loss ``L_edge = 1/M sum exp(-sigma ||grad I||) ||grad pred - grad gt||^2``.
 
     ``grad`` is the forward difference (``d/du``, ``d/dv``) per pixel, ``||grad I||`` the
-    Euclidean gradient magnitude of the grey image (BT.601 luma of an RGB ``image`` in ``[0, 1]``, as everywhere in the package;
-    uint8 images are divided by 255). Invariant to adding a constant to ``pred``.
+    Euclidean gradient magnitude of the grey image (BT.601 luma of an RGB ``image`` in
+    ``[0, 1]``, as everywhere in the package; uint8 images are divided by 255). Invariant to
+    adding a constant to ``pred``.
 
     Sites: a site ``(i, j)`` uses the pixels ``(i, j)``, ``(i, j+1)``, ``(i+1, j)``, which
     must all be in ``valid``. Without ``obj_mask`` that is all (``valid`` is then the

@@ -175,9 +175,13 @@ def object_points(key, view: View, num: int):
     return backproject_points(uv, z, view.K), ok, uv
 
 
+def _centroid(p, ok):
+    """Mean of the points ``p`` ``[M, 3]`` where ``ok`` ``[M]`` (the origin when none)."""
+    return jnp.sum(jnp.where(ok[:, None], p, 0.0), 0) / jnp.maximum(jnp.sum(ok), 1)
+
+
 def _size(p, ok):
-    n = jnp.maximum(jnp.sum(ok), 1)
-    mu = jnp.sum(jnp.where(ok[:, None], p, 0.0), 0) / n
+    mu = _centroid(p, ok)
     return 2.0 * jnp.max(jnp.where(ok, jnp.linalg.norm(p - mu, axis=-1), 0.0))
 
 
@@ -309,10 +313,7 @@ def geometric_hypotheses(q: _Side, r: _Side, tol, cfg: VerifyConfig):
     shape part of the dense score with a loose tolerance; the best ``geometric_keep`` are
     refined by ICP on all points and returned."""
     R = jnp.asarray(rotation_grid(cfg.geometric))
-    nq = jnp.maximum(jnp.sum(q.ok), 1)
-    nr = jnp.maximum(jnp.sum(r.ok), 1)
-    cq = jnp.sum(jnp.where(q.ok[:, None], q.pts, 0.0), 0) / nq
-    cr = jnp.sum(jnp.where(r.ok[:, None], r.pts, 0.0), 0) / nr
+    cq, cr = _centroid(q.pts, q.ok), _centroid(r.pts, r.ok)
     T = se3(R, cr[None] - jnp.einsum("gij,j->gi", R, cq))
     # the sampled points are in random order, so the first ones are a random subsample
     n = min(64, cfg.num_points)
@@ -346,7 +347,7 @@ def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig) -> Verifie
     def perturb(T):
         # [n, 4, 4] -> [n * P, 4, 4], the P copies of each candidate contiguous
         R = jnp.asarray(perturbation_rotations(cfg.perturb_angles))          # [P, 3, 3]
-        c = jnp.sum(jnp.where(r.ok[:, None], r.pts, 0.0), 0) / jnp.maximum(jnp.sum(r.ok), 1)
+        c = _centroid(r.pts, r.ok)
         D = se3(R, c[None] - jnp.einsum("pij,j->pi", R, c))     # turn about the centroid
         Tp = jnp.einsum("pij,njk->npik", D, T).reshape(-1, 4, 4)
         return icp(Tp, q.pts, q.ok, r.pts, r.ok, iters=cfg.perturb_icp_iters,

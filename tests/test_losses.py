@@ -443,6 +443,12 @@ def test_uint8_image_matches_float_image():
     a = L.edge_loss(p, g, v, img8)
     b = L.edge_loss(p, g, v, img8.astype(np.float32) / 255.0)
     np.testing.assert_allclose(float(a), float(b), rtol=1e-6)
+    # the grey image is the BT.601 luma: RGB, its luma as one channel, and [B, H, W] agree
+    y = img8.astype(np.float32) / 255.0 @ np.array([0.299, 0.587, 0.114], np.float32)
+    for grey in (y[..., None], y):
+        np.testing.assert_allclose(float(L.edge_loss(p, g, v, grey)), float(b), rtol=1e-5)
+    with pytest.raises(ValueError, match="image: got 2 channels"):
+        L.edge_loss(p, g, v, np.ones(shape + (2,), np.float32))
 
 
 @pytest.mark.parametrize("bad, arg", [

@@ -20,10 +20,16 @@ images, blind to gain and offset). The score of a direction is
 points); the pose's confidence is the mean over both directions, clipped to [0, 1].
 
 Hypotheses also come from the two point clouds alone (:func:`geometric_hypotheses`): a fixed
-near-uniform grid of rotations (super-Fibonacci spirals, Alexa 2022) with the centroids
-aligned and a few coarse ICP steps, ranked by the shape part of the score; the best few are
-refined by trimmed point-to-point ICP. They let a pair with too few correct matches still
-get a pose, which must then pass the stricter ``strong_score``.
+near-uniform grid of rotations (super-Fibonacci spirals, Alexa 2022) with the two views'
+estimated object centres aligned and a few short-reach coarse ICP steps, ranked by the shape
+part of the score; the best few are refined by trimmed point-to-point ICP. They let a pair
+with too few correct matches still get a pose, which must then pass the stricter
+``strong_score``. A view sees the half of the object facing its camera, so the centroid of
+its points lies in front of the object's centre; at large viewpoint gaps the two views see
+different halves, and aligning the plain centroids puts the right rotation off by a
+fifth of the object size, where ICP drags the partially overlapping surfaces onto each
+other (a wrong basin). Each centroid is therefore moved away from its camera along the ray
+through it (``center_push``) before the centres are aligned.
 
 A local search finishes the ranking (:func:`perturbation_rotations`): the best few
 candidates are turned by small rotations (about each axis of the reference camera through
@@ -79,6 +85,18 @@ class VerifyConfig:
     geometric: number of rotations in the grid of geometric hypotheses (0 = none).
     geometric_keep: how many of them (best by score) are refined and become candidates.
     geometric_icp_iters: ICP iterations refining each kept geometric hypothesis.
+    center_push: the geometric hypotheses align the two views' estimated object centres:
+      each view's visible-point centroid moved away from its camera, along the ray through
+      it, by this fraction of the object size (0 = the plain centroids). The visible
+      surface is the half facing the camera, so its centroid lies in front of the object's
+      centre; at large viewpoint gaps the two views see different halves and the plain
+      centroids are off by about 0.2 of the size (about 7 depth tolerances), while 0.2
+      brings them within about 0.04 at every gap of the viewpoint-gap preset.
+    coarse_icp_iters: ICP steps (on a 64-point subsample) polishing every grid rotation
+      before the coarse ranking; each step drops pairs farther apart than
+      ``coarse_icp_dist`` depth tolerances. With well-placed centres, more and longer-reach
+      steps drag partially overlapping surfaces onto each other (a wrong basin) more often
+      than they help.
     icp_iters: ICP iterations on every candidate (0 = none, the default: measured on the
       viewpoint-gap preset it did not raise AR); the unrefined candidates stay in the pool,
       so refinement can only add options.
@@ -92,7 +110,10 @@ class VerifyConfig:
 
     The defaults of ``min_score``, ``strong_score`` and the local search were chosen on the
     viewpoint-gap preset (``benchmarks/RESULTS.md``, issue #13) as the largest AR at large
-    gaps with at most 2 % false-valid poses.
+    gaps with at most 2 % false-valid poses; those of ``center_push``, ``coarse_icp_iters``
+    and ``coarse_icp_dist`` (before: plain centroids, 3 steps, 10 tolerances) as the most
+    grid candidates within 15-30 degrees of the truth after the coarse ranking at 60-90
+    degrees, then checked for AR and false-valid poses on both synthetic sets.
     """
     num_points: int = 256
     depth_tolerance: float = 0.03
@@ -107,6 +128,9 @@ class VerifyConfig:
     geometric: int = 1024
     geometric_keep: int = 32
     geometric_icp_iters: int = 10
+    center_push: float = 0.2
+    coarse_icp_iters: int = 2
+    coarse_icp_dist: float = 5.0
     icp_iters: int = 0
     perturb_top: int = 8
     perturb_angles: tuple = (5.0, 10.0, 20.0)
@@ -127,6 +151,14 @@ class VerifyConfig:
         if self.geometric and not 1 <= self.geometric_keep <= self.geometric:
             raise ValueError(f"geometric_keep: got {self.geometric_keep}, expected 1.."
                              f"{self.geometric}")
+        if not 0.0 <= self.center_push <= 1.0:
+            raise ValueError(f"center_push: got {self.center_push}, expected a fraction of the "
+                             "object size in [0, 1]")
+        if self.coarse_icp_iters < 0:
+            raise ValueError(f"coarse_icp_iters: got {self.coarse_icp_iters}, expected >= 0")
+        if not self.coarse_icp_dist > 0:
+            raise ValueError(f"coarse_icp_dist: got {self.coarse_icp_dist}, expected > 0 "
+                             "(depth tolerances)")
         if self.perturb_top < 0 or self.perturb_icp_iters < 0:
             raise ValueError(f"perturb_top / perturb_icp_iters: got {self.perturb_top} / "
                              f"{self.perturb_icp_iters}, expected >= 0")
@@ -183,6 +215,14 @@ def _centroid(p, ok):
 def _size(p, ok):
     mu = _centroid(p, ok)
     return 2.0 * jnp.max(jnp.where(ok, jnp.linalg.norm(p - mu, axis=-1), 0.0))
+
+
+def _center(p, ok, push):
+    """Estimated object centre of one view: the centroid of its visible points ``p``
+    ``[M, 3]`` (camera frame) moved by ``push`` (metres) away from the camera along the ray
+    through it."""
+    c = _centroid(p, ok)
+    return c + push * c / jnp.maximum(jnp.linalg.norm(c), 1e-9)
 
 
 def _ncc(a, b, w):
@@ -306,18 +346,20 @@ def _score(T_q2r, q: _Side, r: _Side, tol, cfg: VerifyConfig, photometric: bool 
                   + (g2 - w * b2) * jnp.maximum(c2, 0.0) ** e)
 
 
-def geometric_hypotheses(q: _Side, r: _Side, tol, cfg: VerifyConfig):
+def geometric_hypotheses(q: _Side, r: _Side, tol, size, cfg: VerifyConfig):
     """``[geometric_keep, 4, 4]`` query->reference poses from the two views alone: every
-    rotation of the grid with the point clouds' centroids aligned, each polished by a few
-    coarse ICP steps on a subsample (the partial views' centroids differ), ranked by the
-    shape part of the dense score with a loose tolerance; the best ``geometric_keep`` are
-    refined by ICP on all points and returned."""
+    rotation of the grid with the views' estimated object centres aligned (``center_push``),
+    each polished by ``coarse_icp_iters`` ICP steps on a subsample, ranked by the shape part
+    of the dense score with a loose tolerance; the best ``geometric_keep`` are refined by
+    ICP on all points and returned."""
     R = jnp.asarray(rotation_grid(cfg.geometric))
-    cq, cr = _centroid(q.pts, q.ok), _centroid(r.pts, r.ok)
+    push = cfg.center_push * size
+    cq, cr = _center(q.pts, q.ok, push), _center(r.pts, r.ok, push)
     T = se3(R, cr[None] - jnp.einsum("gij,j->gi", R, cq))
     # the sampled points are in random order, so the first ones are a random subsample
     n = min(64, cfg.num_points)
-    T = icp(T, q.pts[:n], q.ok[:n], r.pts[:n], r.ok[:n], iters=3, max_dist=10.0 * tol)
+    T = icp(T, q.pts[:n], q.ok[:n], r.pts[:n], r.ok[:n], iters=cfg.coarse_icp_iters,
+            max_dist=cfg.coarse_icp_dist * tol)
     # shape only: the texture cannot agree before ICP has aligned the surfaces; the final
     # ranking (with the photometric term) happens after the candidates' refinement
     score = _score(T, q, r, 3.0 * tol, cfg, photometric=False)
@@ -353,7 +395,7 @@ def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig) -> Verifie
         return icp(Tp, q.pts, q.ok, r.pts, r.ok, iters=cfg.perturb_icp_iters,
                    max_dist=3.0 * tol)
 
-    hyp = geometric_hypotheses(q, r, tol, cfg) if cfg.geometric else None
+    hyp = geometric_hypotheses(q, r, tol, size, cfg) if cfg.geometric else None
     return Verifier(score=score, refine=refine, hypotheses=hyp,
                     strong=lambda c: c >= cfg.strong_score,
                     perturb=perturb if cfg.perturb_top else None,

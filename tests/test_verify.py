@@ -238,3 +238,36 @@ def test_local_search_recovers_a_pose_turned_off_by_twelve_degrees(pair):
     eb = float(jnp.rad2deg(rotation_error(Tp[best], gt)))
     assert e0 == pytest.approx(12.0, abs=0.1)
     assert eb < 6.0 and float(cp[best]) > float(c0[0])
+
+
+@pytest.mark.parametrize("kw", [dict(center_push=-0.1), dict(center_push=1.5),
+                                dict(coarse_icp_iters=-1), dict(coarse_icp_dist=0.0)])
+def test_verify_config_rejects_bad_coarse_stage(kw):
+    name = next(iter(kw))
+    with pytest.raises(ValueError, match=name):
+        VerifyConfig(**kw)
+
+
+def test_pushed_centres_find_the_pose_at_a_large_viewpoint_gap():
+    """A mug tilted 75° out of plane: the two views see different halves, so with the plain
+    centroids aligned (and the former coarse ICP, 3 steps reaching 10 tolerances) every
+    geometric hypothesis is far off; with the centres pushed along the viewing rays the
+    best-scored hypothesis is the pose and strong enough to stand without matches."""
+    p = make_pair("mug", axis="x", angle_deg=75, hw=HW, distance=0.3, seed=0)
+    vq, vr = _views(p)
+    gt = jnp.asarray(p.T_q2r)
+
+    def hypotheses(cfg):
+        ver = make_verifier(jax.random.PRNGKey(1), vq, vr, cfg)
+        err = np.rad2deg(np.asarray(rotation_error(ver.hypotheses, gt)))
+        _, conf, _ = map(np.asarray, ver.score(ver.hypotheses, jnp.zeros(err.shape[0])))
+        return ver, err, conf
+
+    _, err_old, _ = hypotheses(VerifyConfig(center_push=0.0, coarse_icp_iters=3,
+                                            coarse_icp_dist=10.0, perturb_top=0))
+    assert err_old.min() > 45.0
+    ver, err, conf = hypotheses(VerifyConfig(perturb_top=0))
+    assert err[np.argmax(conf)] < 10.0 and conf.max() >= VerifyConfig().strong_score
+    src = np.zeros((16, 3), np.float32)
+    res = pose.ransac(jax.random.PRNGKey(0), src, src, jnp.zeros(16, bool), verify=ver)
+    assert bool(res.valid) and float(jnp.rad2deg(rotation_error(res.T, gt))) < 10.0

@@ -128,15 +128,24 @@ def test_verified_ransac_beats_a_wrong_consensus(pair):
 
 
 def test_verification_rejects_when_no_hypothesis_fits(pair):
-    """Only the flipped consensus: the verifier must reject it, with its own status."""
+    """Only the flipped consensus and no geometric hypotheses: the verifier must reject it,
+    with its own status. With the geometric hypotheses (the default) the two views alone
+    give the true pose, accepted without match support (``strong_score``), never the
+    flipped consensus."""
     src, dst = _correspondences(pair, 0, 60)
     cfg = pose.RansacConfig(min_inliers=3, min_inlier_fraction=0.0)
     vq, vr = _views(pair)
-    ver = make_verifier(jax.random.PRNGKey(1), vq, vr, VerifyConfig())
+    ver = make_verifier(jax.random.PRNGKey(1), vq, vr, VerifyConfig(geometric=0))
     res = pose.ransac(jax.random.PRNGKey(0), src, dst, cfg=cfg, verify=ver)
     assert not bool(res.valid) and int(res.status) == status.REJECTED_BY_VERIFICATION
     np.testing.assert_array_equal(np.asarray(res.T), np.eye(4, dtype=np.float32))
     assert float(res.confidence) == 0.0
+    ver = make_verifier(jax.random.PRNGKey(1), vq, vr, VerifyConfig())
+    res = pose.ransac(jax.random.PRNGKey(0), src, dst, cfg=cfg, verify=ver)
+    assert bool(res.valid) and int(res.status) == status.OK
+    assert float(jnp.rad2deg(rotation_error(res.T, jnp.asarray(pair.T_q2r)))) < 10.0
+    assert float(res.confidence) >= VerifyConfig().strong_score
+    assert int(res.num_inliers) == 0                     # none of the flipped matches
 
 
 def test_geometric_hypotheses_and_icp_recover_a_pose_without_matches(pair):

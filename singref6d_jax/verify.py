@@ -90,8 +90,8 @@ class VerifyConfig:
       it, by this fraction of the object size (0 = the plain centroids). The visible
       surface is the half facing the camera, so its centroid lies in front of the object's
       centre; at large viewpoint gaps the two views see different halves and the plain
-      centroids are off by about 0.2 of the size (about 7 depth tolerances), while 0.2
-      brings them within about 0.04 at every gap of the viewpoint-gap preset.
+      centroids are off by 0.13-0.21 of the size at 60-90° (4-7 depth tolerances), while 0.2
+      brings them within 0.03-0.05 at every gap of the viewpoint-gap preset.
     coarse_icp_iters: ICP steps (on a 64-point subsample) polishing every grid rotation
       before the coarse ranking; each step drops pairs farther apart than
       ``coarse_icp_dist`` depth tolerances. With well-placed centres, more and longer-reach

@@ -4,6 +4,11 @@
   input 56 px (``max_depth`` 10 m) -- seconds to compile on 2 CPU cores; random weights.
 * :data:`TINY_SCALER`: narrow token scalers for :data:`TINY_DAV2` (``token_dim`` 32).
 * :data:`TINY_LOFTR`: LoFTR with widths 16/24/32, one self/cross pair of 2 heads, 64 slots.
+* :data:`FAST_VERIFY`: the dense check of every hypothesis without the geometric hypotheses
+  and the local search (``verify.VerifyConfig(geometric=0, perturb_top=0)``), for tests of
+  what surrounds the pose stage (evaluation bookkeeping, pipeline composition with random
+  weights): those two stages are most of the verified stage's compile and run time, and
+  ``tests/test_verify.py`` and the default-config pipeline, demo and CLI tests cover them.
 * :data:`SMALL_LOFTR`: the reduced-width LoFTR architecture of the kornia parity tests
   (``initial_dim`` 32, ``block_dims`` 32/48/64, the released transformer depths); the
   matching kornia config is :func:`testing.references.kornia_loftr_config` with
@@ -18,8 +23,9 @@ from __future__ import annotations
 from singref6d_jax.models import depth_anything as dav2
 from singref6d_jax.models.loftr.loftr import LoFTRConfig
 from singref6d_jax.models.token_scaler import TokenScalerConfig
+from singref6d_jax.verify import VerifyConfig
 
-__all__ = ["TINY_DAV2", "TINY_SCALER", "TINY_LOFTR", "SMALL_LOFTR"]
+__all__ = ["TINY_DAV2", "TINY_SCALER", "TINY_LOFTR", "SMALL_LOFTR", "FAST_VERIFY"]
 
 TINY_DAV2 = dav2.get_config("vits", metric=True, max_depth=10.0, depth=4, layer_idx=(0, 1, 2, 3),
                             embed_dim=48, num_heads=2, features=16, out_channels=(8, 16, 32, 48),
@@ -32,3 +38,5 @@ TINY_LOFTR = LoFTRConfig(initial_dim=16, block_dims=(16, 24, 32), coarse_nhead=2
                          coarse_layers=("self", "cross"), fine_nhead=2, num_slots=64)
 
 SMALL_LOFTR = LoFTRConfig(initial_dim=32, block_dims=(32, 48, 64))
+
+FAST_VERIFY = VerifyConfig(geometric=0, perturb_top=0)

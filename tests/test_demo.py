@@ -81,7 +81,8 @@ def test_demo_figure_depth_panel_is_the_labelled_crop_coloured_over_the_object(
     from singref6d_jax.data.synthetic import make_pair
 
     figs = _capture_figures(monkeypatch)
-    res = demo_mod.run_demo(tmp_path / "demo", size=(240, 320), hypotheses=256, verbose=False)
+    # the frame and hypothesis count of the other in-process demo tests: one compiled program
+    res = demo_mod.run_demo(tmp_path / "demo", size=(120, 160), hypotheses=64, verbose=False)
     assert res["valid"] and len(figs) == 1
     fig = figs[0]
     ax = _depth_axes(fig)
@@ -89,7 +90,7 @@ def test_demo_figure_depth_panel_is_the_labelled_crop_coloured_over_the_object(
     im = ax.images[0]
     assert im.get_array().shape == (256, 256)                  # the crop, not pasted back
     # colour range within the object's own depth (the renderer's, read independently)
-    pair = make_pair("box", axis="z", angle_deg=30.0, hw=(240, 320), seed=0)
+    pair = make_pair("box", axis="z", angle_deg=30.0, hw=(120, 160), seed=0)
     obj = pair.query.depth[pair.query.mask & (pair.query.depth > 0)]
     lo, hi = im.get_clim()
     assert obj.min() - 1e-6 <= lo < hi <= obj.max() + 1e-6

@@ -23,11 +23,15 @@ from singref6d_jax.evaluate.pairs import _unit_axis
 from singref6d_jax.metrics.pose import EvalModel, rotation_error_rad
 from singref6d_jax.pipeline import PipelineConfig, infer
 from singref6d_jax.status import NO_CONSENSUS, OK, STATUS_NAMES
+from testing.configs import FAST_VERIFY
 from testing.writers import write_bop_tree
 
 HW = (160, 208)
 BATCH = 3
-CFG = PipelineConfig(depth="oracle", matcher="sift")
+# the evaluation's bookkeeping does not depend on how the pose stage found its poses: the
+# dense check without the geometric hypotheses and the local search (testing.configs);
+# test_command_line runs the command's own default configuration
+CFG = PipelineConfig(depth="oracle", matcher="sift", verify=FAST_VERIFY)
 PNG = b"\x89PNG\r\n\x1a\n"
 
 

@@ -242,7 +242,7 @@ def small_kornia_converted(tmp_path_factory):
     return km, params, cfg
 
 
-@pytest.mark.parametrize("H,W", [(256, 256), (240, 320)])
+@pytest.mark.parametrize("H,W", [(128, 128), (240, 320)])
 def test_parity_small_both_pe_variants_against_float64(small_kornia_converted, H, W):
     """Reduced-width model, batch 2, both temp_bug_fix settings (one compiled program: the
     flag is a run-time value). Dense tensors <= 1e-5 vs kornia-f32; the confidence matrix and

@@ -31,8 +31,11 @@ def learned():
     p = sd.init(jax.random.PRNGKey(0), mcfg)
     params = {"depth": p["depth"], "scaler": p["scaler"],
               "matcher": loftr.init(jax.random.PRNGKey(1), TINY_LOFTR)}
+    # the dense check stays on; the geometric hypotheses and the local search (tested in
+    # test_verify.py and by the oracle pipelines here) are off: they are most of the
+    # program's compile and run time, and random-weight matches give them nothing to do
     cfg = PipelineConfig(depth="learned", matcher="loftr", depth_model=mcfg, loftr=TINY_LOFTR,
-                         crop_size=64)
+                         crop_size=64, verify=configs.FAST_VERIFY)
     return params, cfg
 
 
@@ -98,7 +101,7 @@ def test_reference_cache_equals_uncached(pairs, learned):
 
 
 def test_bad_input_and_invalid_pairs(pairs, learned):
-    cfg = PipelineConfig(depth="oracle", matcher="sift", crop_size=64)
+    cfg = PipelineConfig(depth="oracle", matcher="sift", crop_size=128)
     b = _batch(pairs)
     with pytest.raises(ValueError, match="query_mask"):
         infer(None, {k: v for k, v in b.items() if k != "query_mask"}, cfg)

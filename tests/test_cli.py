@@ -3,6 +3,7 @@ from pathlib import Path
 import re
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -32,8 +33,24 @@ def _write_pair(d, pair, name):
 
 
 def _run(*args):
+    """The command in a fresh interpreter (``python -m singref6d_jax``): the entry point."""
     return subprocess.run([sys.executable, "-m", "singref6d_jax", *args], capture_output=True,
                           text=True, timeout=600)
+
+
+@pytest.fixture
+def run(capsys):
+    """The command through ``cli.main`` in this process (what a subprocess would return:
+    exit code, stdout, stderr), sharing this process's compiled programs."""
+    def in_process(*args):
+        capsys.readouterr()
+        try:
+            rc = cli.main([str(a) for a in args])
+        except SystemExit as e:                      # argparse's own errors
+            rc = e.code
+        out = capsys.readouterr()
+        return SimpleNamespace(returncode=rc, stdout=out.out, stderr=out.err)
+    return in_process
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +60,7 @@ def files(tmp_path_factory):
     return d, pairs, [_write_pair(d, p, f"p{i}") for i, p in enumerate(pairs)]
 
 
-def test_pose_single_and_list(files):
+def test_pose_single_and_list(files, run):
     d, pairs, fs = files
     f = fs[0]
     out = d / "pose.json"
@@ -59,7 +76,7 @@ def test_pose_single_and_list(files):
     assert err < 2.0
     lst = d / "pairs.jsonl"
     lst.write_text("\n".join(json.dumps(x) for x in fs))
-    r = _run("pose", "--list", str(lst), "--out", str(d / "many.json"))
+    r = run("pose", "--list", str(lst), "--out", str(d / "many.json"))
     assert r.returncode == 0, r.stderr
     many = json.loads((d / "many.json").read_text())
     assert len(many) == 2 and all(m["valid"] for m in many)
@@ -70,14 +87,14 @@ def test_pose_single_and_list(files):
 _ERROR_NUMBER = re.compile(r"(error|err)\W*[-+]?\d|\d\s*(deg|°|mm)\b", re.I)
 
 
-def test_pose_invalid_pair_reports_status_not_errors(files):
+def test_pose_invalid_pair_reports_status_not_errors(files, run):
     d, _, fs = files
     bad = dict(fs[1])
     bad["query_mask"] = str(d / "empty_mask.png")          # no object pixel: cannot be solved
     cv2.imwrite(bad["query_mask"], np.zeros((240, 320), np.uint8))
     lst = d / "mixed.json"
     lst.write_text(json.dumps([fs[0], bad]))
-    r = _run("pose", "--list", str(lst), "--out", str(d / "mixed_out.json"))
+    r = run("pose", "--list", str(lst), "--out", str(d / "mixed_out.json"))
     assert r.returncode == 0, r.stderr
     res = json.loads((d / "mixed_out.json").read_text())
     assert [x["valid"] for x in res] == [True, False]
@@ -88,7 +105,7 @@ def test_pose_invalid_pair_reports_status_not_errors(files):
     assert "1/2 poses valid" in r.stdout and f"failures by status: {st} 1" in r.stdout
     assert not _ERROR_NUMBER.search(r.stdout), r.stdout
     # a single invalid pair: the status is printed, no error numbers
-    r = _run("pose", "--query", bad["query"], "--ref", bad["ref"], "--query-mask",
+    r = run("pose", "--query", bad["query"], "--ref", bad["ref"], "--query-mask",
              bad["query_mask"], "--ref-mask", bad["ref_mask"], "--camera", bad["camera"],
              "--query-depth", bad["query_depth"], "--ref-depth", bad["ref_depth"], "--out",
              str(d / "one_bad.json"))
@@ -156,10 +173,10 @@ def test_camera_reader_error_through_main(files, capsys, monkeypatch):
     assert ok["T_ref"].dtype == np.float32 and ok["K_query"].shape == (3, 3)
 
 
-def test_match_sift_writes_npz_and_png(files):
+def test_match_sift_writes_npz_and_png(files, run):
     d, _, fs = files
     f = fs[0]
-    r = _run("match", f["query"], f["ref"], "--query-mask", f["query_mask"], "--ref-mask",
+    r = run("match", f["query"], f["ref"], "--query-mask", f["query_mask"], "--ref-mask",
              f["ref_mask"], "--out", str(d / "m"))
     assert r.returncode == 0, r.stderr
     z = np.load(d / "m" / "matches.npz")
@@ -167,22 +184,22 @@ def test_match_sift_writes_npz_and_png(files):
     assert (d / "m" / "matches.png").stat().st_size > 10_000
 
 
-def test_clear_errors(files):
+def test_clear_errors(files, run):
     d, _, fs = files
     f = fs[0]
-    r = _run("pose", "--query", f["query"], "--ref", f["ref"], "--query-mask", f["query_mask"],
+    r = run("pose", "--query", f["query"], "--ref", f["ref"], "--query-mask", f["query_mask"],
              "--ref-mask", f["ref_mask"], "--camera", f["camera"], "--out", str(d / "x.json"))
     assert r.returncode == 2 and "query_depth" in r.stderr      # oracle depth needs depth files
-    r = _run("pose", "--query", str(d / "nope.png"), "--ref", f["ref"], "--query-mask",
+    r = run("pose", "--query", str(d / "nope.png"), "--ref", f["ref"], "--query-mask",
              f["query_mask"], "--ref-mask", f["ref_mask"], "--camera", f["camera"])
     assert r.returncode == 2 and "nope.png" in r.stderr
     bad = d / "bad_camera.json"
     bad.write_text(json.dumps({"K_query": np.eye(3).tolist()}))
-    r = _run("pose", "--query", f["query"], "--ref", f["ref"], "--query-mask", f["query_mask"],
+    r = run("pose", "--query", f["query"], "--ref", f["ref"], "--query-mask", f["query_mask"],
              "--ref-mask", f["ref_mask"], "--camera", str(bad), "--query-depth",
              f["query_depth"], "--ref-depth", f["ref_depth"])
     assert r.returncode == 2 and "K_ref" in r.stderr
-    r = _run("depth", f["query"])
+    r = run("depth", f["query"])
     assert r.returncode == 2 and "--depth-weights" in r.stderr
 
 

@@ -1,4 +1,6 @@
 """Dense verification of pose hypotheses (singref6d_jax.verify) and the verified RANSAC."""
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,6 +33,27 @@ def _views(p):
                  _gray(p.ref.rgb)))
 
 
+# Each check builds its verifier inside one compiled program (as the pipeline does): run
+# eagerly, op by op, the same work takes over twice as long.
+@partial(jax.jit, static_argnames=("cfg",))
+def _scores(key, vq, vr, Ts, cfg):
+    """``make_verifier(key, vq, vr, cfg).score(Ts, 0)``: (rank, confidence, accepted)."""
+    return make_verifier(key, vq, vr, cfg).score(Ts, jnp.zeros(Ts.shape[0]))
+
+
+@partial(jax.jit, static_argnames=("rcfg", "vcfg"))
+def _verified_ransac(key_v, key, src, dst, valid, vq, vr, rcfg, vcfg):
+    return pose.ransac(key, src, dst, valid, cfg=rcfg, verify=make_verifier(key_v, vq, vr, vcfg))
+
+
+def _padded(src, dst, n=64):
+    """Correspondences padded to ``n`` slots (fixed-size match sets): src, dst, valid."""
+    k = len(src)
+    pad = np.zeros((n - k, 3), np.float32)
+    return (np.concatenate([src, pad]), np.concatenate([dst, pad]),
+            np.arange(n) < k)
+
+
 def _wrong_hypotheses(p):
     """True T_q2r, the object turned 180° about its own (query-camera) vertical axis, and the
     true rotation with the translation mirrored (negated)."""
@@ -48,10 +71,8 @@ def _wrong_hypotheses(p):
 
 def test_verification_ranks_the_true_pose_first(pair):
     vq, vr = _views(pair)
-    cfg = VerifyConfig()
-    ver = make_verifier(jax.random.PRNGKey(0), vq, vr, cfg)
     Ts = jnp.asarray(_wrong_hypotheses(pair))
-    rank, conf, accept = ver.score(Ts, jnp.zeros(3))
+    rank, conf, accept = _scores(jax.random.PRNGKey(0), vq, vr, Ts, VerifyConfig())
     rank, conf, accept = map(np.asarray, (rank, conf, accept))
     assert np.argmax(rank) == 0 and conf[0] > conf[1:].max() + 0.2
     assert accept[0] and not accept[1:].any()
@@ -113,13 +134,13 @@ def _correspondences(p, n_true, n_wrong, seed=0):
 
 
 def test_verified_ransac_beats_a_wrong_consensus(pair):
-    src, dst = _correspondences(pair, 12, 40)
+    src, dst, valid = _padded(*_correspondences(pair, 12, 40))
     cfg = pose.RansacConfig(min_inliers=3, min_inlier_fraction=0.0, top_k=16)
     key = jax.random.PRNGKey(0)
-    plain = pose.ransac(key, src, dst, cfg=cfg)
+    plain = pose.solve_pose(key, src, dst, valid, cfg=cfg)
     vq, vr = _views(pair)
-    ver = make_verifier(jax.random.PRNGKey(1), vq, vr, VerifyConfig())
-    checked = jax.jit(lambda k, s, d: pose.ransac(k, s, d, cfg=cfg, verify=ver))(key, src, dst)
+    checked = _verified_ransac(jax.random.PRNGKey(1), key, src, dst, valid, vq, vr, cfg,
+                               VerifyConfig())
     gt = jnp.asarray(pair.T_q2r)
     assert float(jnp.rad2deg(rotation_error(plain.T, gt))) > 90      # matches alone: wrong
     assert bool(checked.valid) and int(checked.status) == status.OK
@@ -129,11 +150,11 @@ def test_verified_ransac_beats_a_wrong_consensus(pair):
 
 def test_verification_rejects_when_no_hypothesis_fits(pair):
     """Only the flipped consensus: the verifier must reject it, with its own status."""
-    src, dst = _correspondences(pair, 0, 60)
-    cfg = pose.RansacConfig(min_inliers=3, min_inlier_fraction=0.0)
+    src, dst, valid = _padded(*_correspondences(pair, 0, 60))
+    cfg = pose.RansacConfig(min_inliers=3, min_inlier_fraction=0.0, top_k=16)
     vq, vr = _views(pair)
-    ver = make_verifier(jax.random.PRNGKey(1), vq, vr, VerifyConfig())
-    res = pose.ransac(jax.random.PRNGKey(0), src, dst, cfg=cfg, verify=ver)
+    res = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(0), src, dst, valid, vq, vr,
+                           cfg, VerifyConfig())
     assert not bool(res.valid) and int(res.status) == status.REJECTED_BY_VERIFICATION
     np.testing.assert_array_equal(np.asarray(res.T), np.eye(4, dtype=np.float32))
     assert float(res.confidence) == 0.0
@@ -146,15 +167,22 @@ def test_geometric_hypotheses_and_icp_recover_a_pose_without_matches(pair):
     vq, vr = _views(pair)
     cfg = VerifyConfig(geometric=1024, geometric_keep=32, geometric_icp_iters=10,
                        perturb_top=0)
-    ver = make_verifier(jax.random.PRNGKey(1), vq, vr, cfg)
-    assert ver.hypotheses.shape == (32, 4, 4)
+    src = np.zeros((16, 3), np.float32)
+    none = jnp.zeros(16, bool)
+
+    @jax.jit
+    def hypotheses_scores_and_pose(vq, vr):
+        ver = make_verifier(jax.random.PRNGKey(1), vq, vr, cfg)
+        res = pose.ransac(jax.random.PRNGKey(0), src, src, none, verify=ver)
+        return ver.hypotheses, ver.score(ver.hypotheses, jnp.zeros(32))[1], res
+
+    hyp, conf, res = hypotheses_scores_and_pose(vq, vr)
+    assert hyp.shape == (32, 4, 4)
     gt = jnp.asarray(pair.T_q2r)
-    err = np.rad2deg(np.asarray(rotation_error(ver.hypotheses, gt)))
-    _, conf, _ = map(np.asarray, ver.score(ver.hypotheses, jnp.zeros(32)))
+    err = np.rad2deg(np.asarray(rotation_error(hyp, gt)))
+    conf = np.asarray(conf)
     assert err[np.argmax(conf)] < 10.0                  # the best-scored one is the pose
     assert conf[err > 30].max() < 0.5 * conf.max()
-    src = np.zeros((16, 3), np.float32)
-    res = pose.ransac(jax.random.PRNGKey(0), src, src, jnp.zeros(16, bool), verify=ver)
     assert np.all(np.isfinite(np.asarray(res.T)))
     if conf.max() >= cfg.strong_score:
         assert bool(res.valid) and float(rotation_error(res.T, gt)) < np.deg2rad(10.0)
@@ -162,8 +190,8 @@ def test_geometric_hypotheses_and_icp_recover_a_pose_without_matches(pair):
         assert not bool(res.valid) and int(res.status) == status.TOO_FEW_MATCHES
     strong = VerifyConfig(geometric=1024, geometric_keep=32, min_score=0.5 * conf.max(),
                           strong_score=0.9 * conf.max(), perturb_top=0)
-    res = pose.ransac(jax.random.PRNGKey(0), src, src, jnp.zeros(16, bool),
-                      verify=make_verifier(jax.random.PRNGKey(1), vq, vr, strong))
+    res = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(0), src, src, none, vq, vr,
+                           pose.RansacConfig(), strong)
     assert bool(res.valid) and int(res.status) == status.OK
     assert float(jnp.rad2deg(rotation_error(res.T, gt))) < 10.0
 
@@ -219,7 +247,15 @@ def test_local_search_recovers_a_pose_turned_off_by_twelve_degrees(pair):
     perturbed, ICP-re-aligned copies the best-scored one is closer to the truth and scores
     higher than the candidate itself."""
     vq, vr = _views(pair)
-    ver = make_verifier(jax.random.PRNGKey(0), vq, vr, VerifyConfig(geometric=0))
+    cfg = VerifyConfig(geometric=0)
+
+    @jax.jit
+    def perturbed_and_scores(vq, vr, T_off):
+        ver = make_verifier(jax.random.PRNGKey(0), vq, vr, cfg)
+        Tp = ver.perturb(T_off)
+        return Tp, ver.score(T_off, jnp.zeros(1))[1], ver.score(Tp, jnp.zeros(Tp.shape[0]))[1]
+
+    ver = make_verifier(jax.random.PRNGKey(0), vq, vr, cfg)
     assert ver.perturb is not None and ver.perturb_top == VerifyConfig().perturb_top
     T = np.asarray(pair.T_q2r, np.float64)
     c = (T[:3, :3] @ pair.query.T_m2c[:3, 3] + T[:3, 3])     # object centre, reference camera
@@ -228,11 +264,9 @@ def test_local_search_recovers_a_pose_turned_off_by_twelve_degrees(pair):
     off[:3, 3] = c - off[:3, :3] @ c
     T_off = jnp.asarray((off @ T)[None], jnp.float32)
     gt = jnp.asarray(pair.T_q2r)
-    Tp = ver.perturb(T_off)
+    Tp, c0, cp = perturbed_and_scores(vq, vr, T_off)
     assert Tp.shape == (6 * len(VerifyConfig().perturb_angles), 4, 4)
     assert np.all(np.isfinite(np.asarray(Tp)))
-    _, c0, _ = ver.score(T_off, jnp.zeros(1))
-    _, cp, _ = ver.score(Tp, jnp.zeros(Tp.shape[0]))
     best = int(np.argmax(np.asarray(cp)))
     e0 = float(jnp.rad2deg(rotation_error(T_off[0], gt)))
     eb = float(jnp.rad2deg(rotation_error(Tp[best], gt)))

@@ -281,13 +281,17 @@ def test_loftr_bf16_coarse_matches_within_autocast(loftr_pair, loftr_coarse, cpu
 def test_pose_from_same_correspondences_unchanged():
     """The pose stage never sees the compute dtype: with the same depth and matches (oracle
     depth + SIFT: no learned part) the bf16 and float32 pipelines give bit-identical poses,
-    statuses and confidences."""
+    statuses and confidences. (The dense check is on; its geometric hypotheses and local
+    search, which read no config but their own, are off: two compiled programs of them cost
+    half a minute here.)"""
     from singref6d_jax.data.synthetic import make_pair
     from singref6d_jax.pipeline import PipelineConfig, infer
+    from testing.configs import FAST_VERIFY
     pairs = [make_pair("box", angle_deg=25, hw=(96, 128), distance=0.25, seed=s) for s in (0, 1)]
     batch = pair_batch(pairs, key=jax.random.key(0))
     outs = [infer(None, batch, PipelineConfig(depth="oracle", matcher="sift", crop_size=128,
-                                              precision=pol)) for pol in ("float32", "bfloat16")]
+                                              precision=pol, verify=FAST_VERIFY))
+            for pol in ("float32", "bfloat16")]
     assert np.asarray(outs[0]["valid"]).all()
     for k in ("T_query", "T_q2r", "status", "confidence", "num_inliers"):
         np.testing.assert_array_equal(np.asarray(outs[0][k]), np.asarray(outs[1][k]), err_msg=k)

@@ -251,17 +251,17 @@ def span_ratio(p: jax.Array, inliers: jax.Array, valid: jax.Array) -> jax.Array:
 
 class Verifier(NamedTuple):
     """A dense check of candidate poses, built by :func:`singref6d_jax.verify.make_verifier`
-    (any object with these three fields works; everything must be traceable).
+    (any object with these fields works; everything must be traceable).
 
     score: ``score(T [K, 4, 4], inlier_fraction [K]) -> (rank [K], confidence [K],
-      accept [K] bool)``: rank orders candidates (higher is better), confidence in [0, 1],
-      accept says whether the candidate passes the dense check on its own.
+      accept [K] bool, strong [K] bool)``: rank orders candidates (higher is better),
+      confidence in [0, 1], accept says whether the candidate passes the dense check on its
+      own, strong whether it passes a stricter one that accepts a candidate with too little
+      match support (used for ``hypotheses`` when matches are too few).
     refine: ``refine(T [K, 4, 4]) -> [r*K, 4, 4]`` (e.g. dense ICP; identity is fine): the
       candidates, possibly with refined copies appended as ``r - 1`` more blocks of ``K``.
     hypotheses: ``[G, 4, 4]`` extra candidate poses that need no matches (e.g. from the two
       object point clouds), or ``None``.
-    strong: ``[K] -> bool`` on the confidence: high enough to accept a candidate that has
-      too little match support (used for ``hypotheses`` when matches are too few).
     perturb: optional ``perturb(T [n, 4, 4]) -> [m, 4, 4]``: a local search around the
       ``perturb_top`` best candidates (after the first ranking; e.g. small rotations, each
       re-aligned by ICP). Its poses join the pool and are scored like the others.
@@ -270,7 +270,6 @@ class Verifier(NamedTuple):
     score: Callable
     refine: Callable
     hypotheses: Optional[jax.Array]
-    strong: Callable
     perturb: Optional[Callable] = None
     perturb_top: int = 0
 
@@ -352,7 +351,7 @@ def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig,
         # consensus of matches cannot crowd the right hypothesis out of the top k
         k = min(cfg.top_k, cfg.num_hypotheses)
         real = jnp.isfinite(score)
-        rank0, _, _ = verify.score(Th, jnp.where(real, score, 0.0) / nv)
+        rank0 = verify.score(Th, jnp.where(real, score, 0.0) / nv)[0]
         top_s, top_i = jax.lax.top_k(jnp.where(real, rank0, -jnp.inf), k)
         Tk = jax.vmap(lambda T: _irls(T, src, dst, valid, weight, cfg))(Th[top_i])
         cand_ok = jnp.isfinite(top_s)             # a real (non-degenerate) hypothesis
@@ -367,10 +366,10 @@ def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig,
             cand_ok = cand_ok & jnp.all(jnp.isfinite(Tk), (-2, -1))
             inl_k = valid[None] & (_residuals_sq(Tk, src[None], dst[None]) < th2)   # [K, N]
             num_k = jnp.sum(inl_k, -1).astype(jnp.int32)
-            rank, conf_k, acc_k = verify.score(Tk, num_k / nv)
+            rank, conf_k, acc_k, strong_k = verify.score(Tk, num_k / nv)
             support_k = supported(num_k)
             spans_k = jax.vmap(lambda i: span_ratio(src, i, valid))(inl_k) >= cfg.min_span
-            strong_k = verify.strong(conf_k) & acc_k
+            strong_k = strong_k & acc_k
             # candidates that pass every acceptance test rank above all others
             passes = acc_k & ((support_k & spans_k) | strong_k)
             order = jnp.where(cand_ok, rank + 4.0 * passes, -jnp.inf)

@@ -24,12 +24,14 @@ near-uniform grid of rotations (super-Fibonacci spirals, Alexa 2022) with the tw
 estimated object centres aligned and a few short-reach coarse ICP steps, ranked by the shape
 part of the score; the best few are refined by trimmed point-to-point ICP. They let a pair
 with too few correct matches still get a pose, which must then pass the stricter
-``strong_score``. A view sees the half of the object facing its camera, so the centroid of
-its points lies in front of the object's centre; at large viewpoint gaps the two views see
-different halves, and aligning the plain centroids puts the right rotation off by a
-fifth of the object size, where ICP drags the partially overlapping surfaces onto each
-other (a wrong basin). Each centroid is therefore moved away from its camera along the ray
-through it (``center_push``) before the centres are aligned.
+``strong_score``, or the same score over only the points the pose predicts visible in the
+other view (``visible_score``, with a floor ``min_visible`` on that fraction). A view sees
+the half of the object facing its camera, so the centroid of its points lies in front of
+the object's centre; at large viewpoint gaps the two views see different halves, and
+aligning the plain centroids puts the right rotation off by a fifth of the object size,
+where ICP drags the partially overlapping surfaces onto each other (a wrong basin). Each
+centroid is therefore moved away from its camera along the ray through it
+(``center_push``) before the centres are aligned.
 
 A local search finishes the ranking (:func:`perturbation_rotations`): the best few
 candidates are turned by small rotations (about each axis of the reference camera through
@@ -73,7 +75,19 @@ class VerifyConfig:
     min_score: a pose whose confidence is below this is rejected
       (``rejected_by_verification``).
     strong_score: a candidate without enough match support (e.g. a geometric hypothesis)
-      is accepted only with at least this confidence.
+      is accepted only with at least this confidence, or by the visible-point test below.
+    visible_score: a second way for such a candidate to pass (``None`` = off): the score
+      with each direction's consistent and violating fractions divided by the fraction of
+      its points the pose predicts visible in the other view (consistent + violating;
+      occluded points count in neither), at least this, while that predicted-visible
+      fraction is at least ``min_visible`` in both directions (and the confidence at least
+      ``min_score``). At large viewpoint gaps most points of each view are occluded in the
+      other, so the plain fractions of a right pose stay small (confidence 0.15-0.23 at
+      Z 90° of the viewpoint-gap preset, below ``strong_score``) although the points it
+      does predict visible agree (0.24-0.40 normalised); the wrong poses of the default
+      synthetic set reach 0.22.
+    min_visible: the floor on the predicted-visible fraction (both directions) for the
+      ``visible_score`` test, so that a pose predicting a sliver of overlap cannot pass it.
     match_weight: the ranking adds this times the candidate's match inlier fraction.
     photometric: with the views' gray images, each direction's score is multiplied by
       ``max(ncc, 0) ** ncc_power``, the normalised cross-correlation of the intensities over
@@ -110,7 +124,10 @@ class VerifyConfig:
 
     The defaults of ``min_score``, ``strong_score`` and the local search were chosen on the
     viewpoint-gap preset (``benchmarks/RESULTS.md``, issue #13) as the largest AR at large
-    gaps with at most 2 % false-valid poses; those of ``center_push``, ``coarse_icp_iters``
+    gaps with at most 2 % false-valid poses; those of ``visible_score`` and ``min_visible``
+    as the most right poses at 60-90° with no false-valid pose on the viewpoint-gap preset
+    (seeds 0 and 1) and the default synthetic set (0.26 gains one more seed-0 pose but makes
+    one seed-1 pose false-valid); those of ``center_push``, ``coarse_icp_iters``
     and ``coarse_icp_dist`` (before: plain centroids, 3 steps, 10 tolerances) as the most
     grid candidates within 15-30 degrees of the truth after the coarse ranking at 60-90
     degrees, then checked for AR and false-valid poses on both synthetic sets.
@@ -121,6 +138,8 @@ class VerifyConfig:
     violation_weight: float = 1.0
     min_score: float = 0.12
     strong_score: float = 0.25
+    visible_score: Optional[float] = 0.28
+    min_visible: float = 0.3
     match_weight: float = 0.25
     photometric: bool = True
     blur: int = 5
@@ -145,6 +164,11 @@ class VerifyConfig:
         for name in ("min_score", "strong_score"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name}: got {getattr(self, name)}, expected a value in [0, 1]")
+        if self.visible_score is not None and not 0.0 < self.visible_score <= 1.0:
+            raise ValueError(f"visible_score: got {self.visible_score}, expected a value in "
+                             "(0, 1] or None (off)")
+        if not 0.0 < self.min_visible <= 1.0:
+            raise ValueError(f"min_visible: got {self.min_visible}, expected a fraction in (0, 1]")
         if self.geometric < 0 or self.icp_iters < 0:
             raise ValueError(f"geometric / icp_iters: got {self.geometric} / {self.icp_iters}, "
                              "expected >= 0")
@@ -334,16 +358,25 @@ def _side(key, view: View, cfg: VerifyConfig) -> _Side:
     return _Side(pts, ok, sample_nearest(g, uv[:, 0], uv[:, 1]), view, g)
 
 
-def _score(T_q2r, q: _Side, r: _Side, tol, cfg: VerifyConfig, photometric: bool = True):
+def _score(T_q2r, q: _Side, r: _Side, tol, cfg: VerifyConfig, photometric: bool = True,
+           visible: bool = False):
     """Symmetric dense score ``[K]`` of query->reference poses ``[K, 4, 4]``: per direction
     ``(consistent - violation_weight * violating) * max(ncc, 0) ** ncc_power``, averaged (without the
-    NCC factor for ``photometric=False``)."""
+    NCC factor for ``photometric=False``). With ``visible=True`` it returns ``(score,
+    visible_score [K], min_visible [K])``: the same average with each direction's
+    fractions divided by its predicted-visible fraction (consistent + violating), and the
+    smaller of the two predicted-visible fractions."""
     gq, gr = (q.gray_pts, r.gray_pts) if photometric else (None, None)
     g1, b1, c1 = consistency(T_q2r, q.pts, q.ok, r.view, tol, gq, r.gray)
     g2, b2, c2 = consistency(se3_inverse(T_q2r), r.pts, r.ok, q.view, tol, gr, q.gray)
     w, e = cfg.violation_weight, cfg.ncc_power
-    return 0.5 * ((g1 - w * b1) * jnp.maximum(c1, 0.0) ** e
-                  + (g2 - w * b2) * jnp.maximum(c2, 0.0) ** e)
+    s1, s2 = (g1 - w * b1) * jnp.maximum(c1, 0.0) ** e, (g2 - w * b2) * jnp.maximum(c2, 0.0) ** e
+    score = 0.5 * (s1 + s2)
+    if not visible:
+        return score
+    v1, v2 = g1 + b1, g2 + b2
+    vis = 0.5 * (s1 / jnp.maximum(v1, 1e-6) + s2 / jnp.maximum(v2, 1e-6))
+    return score, vis, jnp.minimum(v1, v2)
 
 
 def geometric_hypotheses(q: _Side, r: _Side, tol, size, cfg: VerifyConfig):
@@ -377,8 +410,13 @@ def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig) -> Verifie
     enough = (jnp.sum(q.ok) >= 8) & (jnp.sum(r.ok) >= 8)
 
     def score(T, inlier_fraction):
-        c = jnp.where(enough, jnp.clip(_score(T, q, r, tol, cfg), 0.0, 1.0), 0.0)
-        return c + cfg.match_weight * inlier_fraction, c, c >= cfg.min_score
+        c, vis, vmin = _score(T, q, r, tol, cfg, visible=True)
+        c = jnp.where(enough, jnp.clip(c, 0.0, 1.0), 0.0)
+        accept = c >= cfg.min_score
+        strong = c >= cfg.strong_score
+        if cfg.visible_score is not None:
+            strong = strong | (enough & (vis >= cfg.visible_score) & (vmin >= cfg.min_visible))
+        return c + cfg.match_weight * inlier_fraction, c, accept, strong & accept
 
     def refine(T):
         if cfg.icp_iters == 0:
@@ -397,6 +435,5 @@ def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig) -> Verifie
 
     hyp = geometric_hypotheses(q, r, tol, size, cfg) if cfg.geometric else None
     return Verifier(score=score, refine=refine, hypotheses=hyp,
-                    strong=lambda c: c >= cfg.strong_score,
                     perturb=perturb if cfg.perturb_top else None,
                     perturb_top=cfg.perturb_top)

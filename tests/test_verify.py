@@ -37,7 +37,7 @@ def _views(p):
 # eagerly, op by op, the same work takes over twice as long.
 @partial(jax.jit, static_argnames=("cfg",))
 def _scores(key, vq, vr, Ts, cfg):
-    """``make_verifier(key, vq, vr, cfg).score(Ts, 0)``: (rank, confidence, accepted)."""
+    """``make_verifier(key, vq, vr, cfg).score(Ts, 0)``: (rank, confidence, accepted, strong)."""
     return make_verifier(key, vq, vr, cfg).score(Ts, jnp.zeros(Ts.shape[0]))
 
 
@@ -79,7 +79,7 @@ def _wrong_hypotheses(p):
 def test_verification_ranks_the_true_pose_first(pair):
     vq, vr = _views(pair)
     Ts = jnp.asarray(_wrong_hypotheses(pair))
-    rank, conf, accept = _scores(jax.random.PRNGKey(0), vq, vr, Ts, VerifyConfig())
+    rank, conf, accept, _ = _scores(jax.random.PRNGKey(0), vq, vr, Ts, VerifyConfig())
     rank, conf, accept = map(np.asarray, (rank, conf, accept))
     assert np.argmax(rank) == 0 and conf[0] > conf[1:].max() + 0.2
     assert accept[0] and not accept[1:].any()
@@ -316,3 +316,29 @@ def test_pushed_centres_find_the_pose_at_a_large_viewpoint_gap():
     res = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(0), src, src,
                            jnp.zeros(16, bool), vq, vr, pose.RansacConfig(), cfg)
     assert bool(res.valid) and float(jnp.rad2deg(rotation_error(res.T, gt))) < 10.0
+
+
+@pytest.mark.parametrize("kw", [dict(visible_score=0.0), dict(visible_score=1.5),
+                                dict(min_visible=0.0), dict(min_visible=1.2)])
+def test_verify_config_rejects_bad_visible_test(kw):
+    name = next(iter(kw))
+    with pytest.raises(ValueError, match=name):
+        VerifyConfig(**kw)
+
+
+def test_visible_point_test_accepts_a_right_pose_at_a_large_gap():
+    """A box turned 125° out of plane: most points of each view are hidden in the other, so
+    the true pose's confidence is below strong_score, but the points it predicts visible
+    agree; the visible-point test lets it stand without matches. The box turned 180° about
+    its vertical axis is strong neither way, and a floor on the predicted-visible fraction
+    above this pose's (0.34) turns the test off for it."""
+    p = make_pair("box", axis="x", angle_deg=125, hw=HW, distance=0.3, seed=0)
+    vq, vr = _views(p)
+    Ts = jnp.asarray(_wrong_hypotheses(p)[:2])
+    key = jax.random.PRNGKey(0)
+    _, conf, accept, strong = map(np.asarray, _scores(key, vq, vr, Ts, VerifyConfig()))
+    assert VerifyConfig().min_score <= conf[0] < VerifyConfig().strong_score
+    assert accept[0] and strong[0] and not strong[1]
+    _, _, _, s_off = _scores(key, vq, vr, Ts, VerifyConfig(visible_score=None))
+    _, _, _, s_floor = _scores(key, vq, vr, Ts, VerifyConfig(min_visible=0.5))
+    assert not np.asarray(s_off).any() and not np.asarray(s_floor).any()

@@ -82,10 +82,10 @@ class VerifyConfig:
       occluded points count in neither), at least this, while that predicted-visible
       fraction is at least ``min_visible`` in both directions (and the confidence at least
       ``min_score``). At large viewpoint gaps most points of each view are occluded in the
-      other, so the plain fractions of a right pose stay small (confidence 0.15-0.23 at
-      Z 90° of the viewpoint-gap preset, below ``strong_score``) although the points it
-      does predict visible agree (0.24-0.40 normalised); the wrong poses of the default
-      synthetic set reach 0.22.
+      other, so the plain fractions of a right pose stay small although the points it
+      does predict visible agree (the poses this gains at Z 90° of the viewpoint-gap
+      preset: confidence 0.20-0.23, below ``strong_score``, normalised 0.34-0.40); the
+      wrong unsupported candidates of the default synthetic set reach 0.22 normalised.
     min_visible: the floor on the predicted-visible fraction (both directions) for the
       ``visible_score`` test, so that a pose predicting a sliver of overlap cannot pass it.
     match_weight: the ranking adds this times the candidate's match inlier fraction.

@@ -358,22 +358,19 @@ def _side(key, view: View, cfg: VerifyConfig) -> _Side:
     return _Side(pts, ok, sample_nearest(g, uv[:, 0], uv[:, 1]), view, g)
 
 
-def _score(T_q2r, q: _Side, r: _Side, tol, cfg: VerifyConfig, photometric: bool = True,
-           visible: bool = False):
-    """Symmetric dense score ``[K]`` of query->reference poses ``[K, 4, 4]``: per direction
-    ``(consistent - violation_weight * violating) * max(ncc, 0) ** ncc_power``, averaged (without the
-    NCC factor for ``photometric=False``). With ``visible=True`` it returns ``(score,
-    visible_score [K], min_visible [K])``: the same average with each direction's
-    fractions divided by its predicted-visible fraction (consistent + violating), and the
-    smaller of the two predicted-visible fractions."""
+def _score(T_q2r, q: _Side, r: _Side, tol, cfg: VerifyConfig, photometric: bool = True):
+    """Symmetric dense scores of query->reference poses ``[K, 4, 4]``: ``(score [K],
+    visible_score [K], min_visible [K])``. ``score``: per direction ``(consistent -
+    violation_weight * violating) * max(ncc, 0) ** ncc_power``, averaged (without the NCC
+    factor for ``photometric=False``); ``visible_score``: the same average with each
+    direction's value divided by its predicted-visible fraction (consistent + violating);
+    ``min_visible``: the smaller of the two predicted-visible fractions."""
     gq, gr = (q.gray_pts, r.gray_pts) if photometric else (None, None)
     g1, b1, c1 = consistency(T_q2r, q.pts, q.ok, r.view, tol, gq, r.gray)
     g2, b2, c2 = consistency(se3_inverse(T_q2r), r.pts, r.ok, q.view, tol, gr, q.gray)
     w, e = cfg.violation_weight, cfg.ncc_power
     s1, s2 = (g1 - w * b1) * jnp.maximum(c1, 0.0) ** e, (g2 - w * b2) * jnp.maximum(c2, 0.0) ** e
     score = 0.5 * (s1 + s2)
-    if not visible:
-        return score
     v1, v2 = g1 + b1, g2 + b2
     vis = 0.5 * (s1 / jnp.maximum(v1, 1e-6) + s2 / jnp.maximum(v2, 1e-6))
     return score, vis, jnp.minimum(v1, v2)
@@ -395,7 +392,7 @@ def geometric_hypotheses(q: _Side, r: _Side, tol, size, cfg: VerifyConfig):
             max_dist=cfg.coarse_icp_dist * tol)
     # shape only: the texture cannot agree before ICP has aligned the surfaces; the final
     # ranking (with the photometric term) happens after the candidates' refinement
-    score = _score(T, q, r, 3.0 * tol, cfg, photometric=False)
+    score = _score(T, q, r, 3.0 * tol, cfg, photometric=False)[0]
     _, idx = jax.lax.top_k(score, cfg.geometric_keep)
     T = T[idx]
     return icp(T, q.pts, q.ok, r.pts, r.ok, iters=cfg.geometric_icp_iters, max_dist=3.0 * tol)
@@ -410,7 +407,7 @@ def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig) -> Verifie
     enough = (jnp.sum(q.ok) >= 8) & (jnp.sum(r.ok) >= 8)
 
     def score(T, inlier_fraction):
-        c, vis, vmin = _score(T, q, r, tol, cfg, visible=True)
+        c, vis, vmin = _score(T, q, r, tol, cfg)
         c = jnp.where(enough, jnp.clip(c, 0.0, 1.0), 0.0)
         accept = c >= cfg.min_score
         strong = c >= cfg.strong_score

@@ -325,8 +325,6 @@ def _core_loftr(params, q_in, ref, T_ref, key, cfg):
     from singref6d_jax.models.loftr import loftr
 
     q = _encode_side(params, *q_in, cfg)
-    B = T_ref.shape[0]
-    ref = _broadcast_ref(ref, B)
     m = loftr.match_encoded(params["matcher"], cfg.loftr, q["features"], ref["features"],
                             q["mask"], ref["mask"])
     return _solve(key, m, q, ref, T_ref, cfg)
@@ -334,11 +332,19 @@ def _core_loftr(params, q_in, ref, T_ref, key, cfg):
 
 @partial(jax.jit, static_argnames=("cfg",))
 def _pose_jit(key, m, q, r, T_ref, cfg):
-    return _solve(key, m, q, _broadcast_ref(r, T_ref.shape[0]), T_ref, cfg)
+    return _solve(key, m, q, r, T_ref, cfg)
 
 
 def _key(k):
-    return jax.random.PRNGKey(0) if k is None else k
+    """The key the jitted stages get: a raw key of the default implementation, so that
+    ``None``, ``PRNGKey(seed)`` and ``key(seed)`` (same bits) run one compiled program; a
+    typed key of another implementation is passed as it is."""
+    if k is None:
+        return jax.random.PRNGKey(0)
+    if jax.dtypes.issubdtype(k.dtype, jax.dtypes.prng_key) and \
+            jax.random.key_impl(k) == jax.random.key_impl(jax.random.key(0)):
+        return jax.random.key_data(k)
+    return k
 
 
 def encode_reference(params: Optional[Mapping], ref_batch: Mapping,
@@ -407,18 +413,20 @@ def infer(params: Optional[Mapping], batch: Mapping, config: PipelineConfig = No
             raise ValueError(f"ref_cache: got batch {nb}, expected 1 or {B} (the query batch)")
         b["T_ref"] = T
     key = _key(b["key"])
+    B = b["query_rgb"].shape[0]
     q_in = (b["query_rgb"], b["query_mask"], b["K_query"], b.get("query_depth"))
     if config.matcher == "loftr":
         # the reference is always encoded by the same compiled program, so a cached
         # reference gives bit-identical results to an uncached one of the same batch
         ref = ref_cache if ref_cache is not None else _encode_jit(
             params, b["ref_rgb"], b["ref_mask"], b["K_ref"], b.get("ref_depth"), config)
-        return _core_loftr(params, q_in, ref, b["T_ref"], key, config)
+        # a batch-1 cache is broadcast here, outside the jit: the program is the one of an
+        # uncached batch, and a cached reference gives the same bits as an uncached one
+        return _core_loftr(params, q_in, _broadcast_ref(ref, B), b["T_ref"], key, config)
     # SIFT: jitted encode -> host OpenCV matching on the crops -> jitted pose
     q = _encode_jit(params, *q_in, config)
     r = ref_cache if ref_cache is not None else _encode_jit(
         params, b["ref_rgb"], b["ref_mask"], b["K_ref"], b.get("ref_depth"), config)
-    B = b["query_rgb"].shape[0]
     r = _broadcast_ref(r, B)
     q_rgb = np.asarray(jnp.clip(jnp.round(q["rgb"]), 0, 255)).astype(np.uint8)
     r_rgb = np.asarray(jnp.clip(jnp.round(r["rgb"]), 0, 255)).astype(np.uint8)

@@ -1,7 +1,8 @@
 """Shared test setup (this process is the suite's entry point, so process-wide JAX settings
 belong here; subprocesses started by tests inherit them through the environment):
 
-* float32 products at the highest matmul precision (the parity tests' premise);
+* float32 products at the highest matmul precision (the parity tests' premise), set in the
+  environment so that subprocesses compile the same programs;
 * ``JAX_DISABLE_MOST_OPTIMIZATIONS=1``: XLA skips its LLVM optimisation (backend level 0)
   but keeps the HLO passes, so programs compute the same values and compile several times
   faster -- the suite's models are tiny and compiling, not running, is most of its time;
@@ -18,6 +19,9 @@ import shutil
 import tempfile
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+# through the environment, so that a subprocess (CLI, demo) lowers the same programs as this
+# process and the two share the compilation cache
+os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
 if os.environ.get("SINGREF6D_TEST_OPTIMIZE", "0") != "1":
     os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:

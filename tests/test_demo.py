@@ -46,7 +46,7 @@ def test_demo_invalid_pose_says_why_and_prints_no_errors(tmp_path, monkeypatch, 
 
     monkeypatch.setattr(demo_mod, "infer", failing)
     out = tmp_path / "demo"
-    res = demo_mod.run_demo(out, size=(120, 160), hypotheses=64)
+    res = demo_mod.run_demo(out, size=(120, 160))
     text = capsys.readouterr().out
     assert res["valid"] is False and res["status"] == "no_consensus" == STATUS_NAMES[NO_CONSENSUS]
     assert res["confidence"] == 0.0
@@ -81,8 +81,10 @@ def test_demo_figure_depth_panel_is_the_labelled_crop_coloured_over_the_object(
     from singref6d_jax.data.synthetic import make_pair
 
     figs = _capture_figures(monkeypatch)
-    # the frame and hypothesis count of the other in-process demo tests: one compiled program
-    res = demo_mod.run_demo(tmp_path / "demo", size=(120, 160), hypotheses=64, verbose=False)
+    # a small frame, the demo's default pose stage: the pose program is the one of the
+    # subprocess demo above and of the CLI's single pairs (crops are 256x256 whatever the
+    # frame), compiled once for the whole run through the session's compilation cache
+    res = demo_mod.run_demo(tmp_path / "demo", size=(120, 160), verbose=False)
     assert res["valid"] and len(figs) == 1
     fig = figs[0]
     ax = _depth_axes(fig)
@@ -116,7 +118,7 @@ def test_demo_figure_of_an_invalid_pose_is_titled_invalid(tmp_path, monkeypatch)
 
     monkeypatch.setattr(demo_mod, "infer", failing)
     figs = _capture_figures(monkeypatch)
-    demo_mod.run_demo(tmp_path / "demo", size=(120, 160), hypotheses=64, verbose=False)
+    demo_mod.run_demo(tmp_path / "demo", size=(120, 160), verbose=False)
     fig = figs[0]
     sup = fig._suptitle.get_text()
     assert "pose invalid (no_consensus)" in sup

@@ -82,13 +82,15 @@ def _check_official(model, params, cfg, shape, layers):
 
 # -------------------------------------------------------------------------- parity
 
-def test_parity_official_vits_518x700_batch2(tmp_path):
-    """Full ViT-S (relative) at a non-square 518x700 (37x50 grid: the +0.1 offset and the
-    scale-factor coordinate map change even the 37-row axis), batch 2."""
+def test_parity_official_vits_266x700_batch2(tmp_path):
+    """Full ViT-S (relative) at a non-square 266x700, batch 2: a 19x50 patch grid, so the
+    37x37 position grid is downsampled along one axis and upsampled along the other (the
+    37-row axis itself, where the +0.1 offset and the scale-factor coordinate map still
+    resample, is checked at 518 rows on the reduced models below)."""
     m = official_dav2(small=False, metric=False)
     params, cfg = convert_official(m, tmp_path, "depth_anything_v2_vits.pth")
     assert cfg == da.get_config("vits")
-    _check_official(m, params, cfg, (2, 3, 518, 700), [2, 5, 8, 11])
+    _check_official(m, params, cfg, (2, 3, 266, 700), [2, 5, 8, 11])
 
 
 @pytest.mark.parametrize("metric,ffn", [(False, "mlp"), (True, "swiglu")])

@@ -410,8 +410,10 @@ def test_command_line(tmp_path):
                  "--pair-list", "--depth-weights", "--scaler-ckpt", "--loftr-weights",
                  "--no-verify"):
         assert flag in r.stdout
+    # batch 1: the command's default pose stage at batch 1 is the program of the CLI's and
+    # the demo's single pairs (tests/test_cli.py, tests/test_demo.py), compiled once per run
     doc = ev.main(["--dataset", "synthetic", "--pairs", "2", "--seed", "5", "--size",
-                   str(HW[0]), str(HW[1]), "--batch-size", str(BATCH), "--out",
+                   str(HW[0]), str(HW[1]), "--batch-size", "1", "--out",
                    str(tmp_path / "cli"), "--no-progress"])
     assert doc["counts"]["attempted"] == 2 and doc["seed"] == 5
     assert doc["setting"] == {"matcher": "sift", "depth": "oracle", "depth_prior": False,

@@ -204,15 +204,16 @@ def test_winograd_conv_matches_direct_and_float64():
         assert rel(wino, ref) <= max(2 * rel(direct, ref), 1e-6)
 
 
-def test_parity_full_240x320_outdoor_via_cli(tmp_path):
-    """Official architecture, 240x320, batch 2, temp_bug_fix=False inferred from the file
-    name (outdoor_ds.ckpt, Lightning layout), default fine buckets."""
+def test_parity_full_160x224_outdoor_via_cli(tmp_path):
+    """Official architecture, non-square 160x224 (a 20x28 coarse grid), batch 2,
+    temp_bug_fix=False inferred from the file name (outdoor_ds.ckpt, Lightning layout),
+    default fine buckets."""
     kc = kornia_cfg(small=False, tbf=False)
     km = kornia_loftr(kc, seed=0)
     params, cfg = convert_via_file(km, tmp_path, "outdoor_ds.ckpt")
     assert cfg.temp_bug_fix is False
     cfg = dataclasses.replace(cfg, threshold=0.0, depth_fusion="none")
-    x0, x1 = images(2, 240, 320, seed=2)
+    x0, x1 = images(2, 160, 224, seed=2)
     out, st = kornia_run(km, x0, x1)
     res, diag = match(params, cfg, jnp.asarray(x0.numpy()[:, 0]), jnp.asarray(x1.numpy()[:, 0]),
                       diagnostics=True)
@@ -242,7 +243,7 @@ def small_kornia_converted(tmp_path_factory):
     return km, params, cfg
 
 
-@pytest.mark.parametrize("H,W", [(128, 128), (240, 320)])
+@pytest.mark.parametrize("H,W", [(128, 128), (160, 224)])
 def test_parity_small_both_pe_variants_against_float64(small_kornia_converted, H, W):
     """Reduced-width model, batch 2, both temp_bug_fix settings (one compiled program: the
     flag is a run-time value). Dense tensors <= 1e-5 vs kornia-f32; the confidence matrix and

@@ -86,15 +86,20 @@ def test_reference_cache_equals_uncached(pairs, learned):
         np.testing.assert_array_equal(np.asarray(cached[k]), np.asarray(full[k]), err_msg=k)
     for a, c in zip(full["matches"], cached["matches"]):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
-    # one reference (batch 1) serving both queries: the same reference as pair 0's
+    # one reference (a batch-1 cache: pair 0's) serving both queries; it is broadcast
+    # outside the jit, so this runs the uncached batch's program: no compile, the same bits
+    two = encode_reference(params, refs, cfg)
+    one = jax.tree_util.tree_map(lambda a: a[:1], two)
     same = _batch([pairs[0], pairs[0]], depth=False)
-    one = encode_reference(params, {k: same[k][:1] for k in ("ref_rgb", "ref_mask", "K_ref")}, cfg)
     qs = {k: v for k, v in same.items() if not k.startswith("ref_") and k != "K_ref"}
+    n_core = pl._core_loftr._cache_size()
     served = infer(params, qs, cfg, ref_cache=one)
-    np.testing.assert_allclose(np.asarray(served["depth_ref"][1]), np.asarray(full["depth_ref"][0]),
-                               rtol=1e-5)
-    np.testing.assert_array_equal(np.asarray(served["depth_ref"][0]), np.asarray(served["depth_ref"][1]))
-    two = encode_reference(params, refs, cfg)                      # batch 2 cannot serve 3
+    assert pl._core_loftr._cache_size() == n_core
+    for k in ("depth_ref", "T_query", "valid", "confidence"):
+        for i in range(2):
+            np.testing.assert_array_equal(np.asarray(served[k][i]), np.asarray(full[k][0]),
+                                          err_msg=f"{k}[{i}]")
+    # batch 2 cannot serve 3
     q3 = {k: (np.concatenate([v, v[:1]]) if k != "key" else v) for k, v in qs.items()}
     with pytest.raises(ValueError, match="ref_cache: got batch 2, expected 1 or 3"):
         infer(params, q3, cfg, ref_cache=two)
@@ -192,18 +197,21 @@ def test_training_and_inference_share_the_depth_preprocessing(pairs, learned):
                                rtol=2e-6, atol=0)          # two programs: float32 rounding
 
 
-def test_query_and_reference_of_different_sizes_compile_once(learned):
-    """Query and reference frames may differ in size; a batch compiles once per shape pair."""
+def test_query_and_reference_of_different_sizes_compile_once(pairs, learned):
+    """Query and reference frames may differ in size. The reference is encoded by its own
+    program (once per reference shape) into crop-sized features, so the query program is
+    the one of its frame size whatever the reference's: a new reference size compiles one
+    reference encoding and nothing else."""
     params, cfg = learned
-    q = [make_pair("box", angle_deg=20, hw=(104, 136), distance=0.25, seed=s) for s in (3, 4)]
+    b = _batch(pairs, depth=False)                      # 96 x 128 query and reference
+    infer(params, b, cfg)                               # (compiled by the tests above)
     r = [make_pair("box", angle_deg=20, hw=(80, 112), distance=0.25, seed=s) for s in (3, 4)]
-    b = _batch(q, depth=False)
     rb = _batch(r, depth=False)
-    b.update({k: rb[k] for k in ("ref_rgb", "ref_mask", "K_ref")})
+    b.update({k: rb[k] for k in ("ref_rgb", "ref_mask", "K_ref", "T_ref")})
     n0, e0 = pl._core_loftr._cache_size(), pl._encode_jit._cache_size()
     out = infer(params, b, cfg)
     infer(params, {**b, "key": jax.random.PRNGKey(3)}, cfg)
-    assert pl._core_loftr._cache_size() == n0 + 1       # the 104x136 query program
+    assert pl._core_loftr._cache_size() == n0           # the 96x128 query program
     assert pl._encode_jit._cache_size() == e0 + 1       # the 80x112 reference encoding
     assert out["depth_ref"].shape == (2, cfg.crop_size, cfg.crop_size)
     assert np.all(np.isfinite(np.asarray(out["T_query"])))
@@ -291,8 +299,15 @@ def test_typed_and_raw_keys_are_accepted(pairs):
     b = _batch(pairs)
     for key in (jax.random.key(0), np.asarray(jax.random.PRNGKey(0)), None):
         assert pl.validate_batch({**b, "key": key}, cfg)["key"] is key
-    # a typed key runs the whole pipeline (the RANSAC split accepts it) to a valid pose
+    # a typed key runs the whole pipeline to a valid pose, with the program of the raw key
+    # of the same bits (test_oracle_sift_recovers_pose compiles it when run first) and the
+    # same result
+    raw = infer(None, b, cfg)
+    n = pl._pose_jit._cache_size()
     out = infer(None, {**b, "key": jax.random.key(0)}, cfg)
+    assert pl._pose_jit._cache_size() == n
+    for k in ("T_query", "status", "confidence"):
+        np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(raw[k]), err_msg=k)
     assert np.asarray(out["valid"]).all()
     gt = np.stack([p.query.T_m2c for p in pairs])
     assert np.all(np.rad2deg(np.asarray(rotation_error(out["T_query"], gt))) < 3.0)

@@ -12,6 +12,9 @@ from singref6d_jax.geometry import rotation_error
 from testing.problems import rigid_problem
 
 _problem = functools.partial(rigid_problem, outlier_frac=0.6)   # 60 % outliers unless given
+# jitted, as RANSAC and ICP call it (one small program per point count; run eagerly, op by
+# op, each new count compiles every primitive again)
+_procrustes = jax.jit(pose.weighted_procrustes)
 
 
 @settings(max_examples=25, deadline=None)
@@ -22,7 +25,7 @@ def test_procrustes_exact_noiseless(seed, n):
     t = rng.normal(size=3)
     src = rng.normal(size=(n, 3))
     dst = src @ R.T + t
-    T, ok = pose.weighted_procrustes(src.astype(np.float32), dst.astype(np.float32))
+    T, ok = _procrustes(src.astype(np.float32), dst.astype(np.float32))
     assert bool(ok)
     np.testing.assert_allclose(np.asarray(T[:3, :3]), R, atol=2e-4)
     np.testing.assert_allclose(np.asarray(T[:3, 3]), t, atol=2e-4)
@@ -36,11 +39,11 @@ def test_procrustes_permutation_and_zero_weight_padding(seed):
     src = rng.normal(size=(20, 3)).astype(np.float32)
     dst = (src @ Rotation.random(random_state=seed).as_matrix().T + 0.3 + rng.normal(0, 0.05, (20, 3))).astype(np.float32)
     w = rng.uniform(0.1, 1, 20).astype(np.float32)
-    T1, _ = pose.weighted_procrustes(src, dst, w)
+    T1, _ = _procrustes(src, dst, w)
     perm = rng.permutation(20)
-    T2, _ = pose.weighted_procrustes(src[perm], dst[perm], w[perm])
+    T2, _ = _procrustes(src[perm], dst[perm], w[perm])
     pad = rng.normal(size=(13, 3)).astype(np.float32) * 100
-    T3, _ = pose.weighted_procrustes(np.concatenate([src, pad]), np.concatenate([dst, -pad]),
+    T3, _ = _procrustes(np.concatenate([src, pad]), np.concatenate([dst, -pad]),
                                      np.concatenate([w, np.zeros(13, np.float32)]))
     np.testing.assert_allclose(T1, T2, atol=1e-5)
     np.testing.assert_allclose(T1, T3, atol=1e-5)
@@ -50,13 +53,13 @@ def test_procrustes_reflection_safe_and_zero_weight():
     rng = np.random.default_rng(0)
     src = rng.normal(size=(30, 3)).astype(np.float32)
     dst = src * np.array([1, 1, -1], np.float32)          # a mirror: best proper rotation
-    T, ok = pose.weighted_procrustes(src, dst)
+    T, ok = _procrustes(src, dst)
     assert bool(ok) and np.linalg.det(np.asarray(T[:3, :3])) > 0.999
-    T, ok = pose.weighted_procrustes(src, dst, np.zeros(30, np.float32))
+    T, ok = _procrustes(src, dst, np.zeros(30, np.float32))
     assert not bool(ok)
     np.testing.assert_array_equal(np.asarray(T), np.eye(4))
     # batched
-    Tb, okb = pose.weighted_procrustes(np.stack([src, src]), np.stack([src + 1, dst]))
+    Tb, okb = _procrustes(np.stack([src, src]), np.stack([src + 1, dst]))
     assert Tb.shape == (2, 4, 4) and okb.shape == (2,)
     np.testing.assert_allclose(np.asarray(Tb[0, :3, 3]), [1, 1, 1], atol=1e-5)
 

@@ -208,23 +208,22 @@ def test_geometric_hypotheses_and_icp_recover_a_pose_without_matches(pair):
 
 
 def test_verified_ransac_one_trace_and_never_nan(pair):
+    """The default dense check (geometric hypotheses and local search on) inside RANSAC: NaN
+    points and a NaN query depth map give a finite, invalid result from the same compiled
+    program (the one of test_verified_ransac_beats_a_wrong_consensus, when run first)."""
     vq, vr = _views(pair)
-    cfg = VerifyConfig(geometric=64, geometric_keep=4, icp_iters=2)
-
-    def f(k, s, d, v, dq):
-        ver = make_verifier(k, View(dq, vq.mask, vq.K, vq.gray), vr, cfg)
-        return pose.ransac(k, s, d, v, cfg=pose.RansacConfig(top_k=4), verify=ver)
-
-    fj = jax.jit(f)
-    src, dst = _correspondences(pair, 20, 10)
-    n0 = fj._cache_size()
-    a = fj(jax.random.PRNGKey(0), src, dst, jnp.ones(30, bool), vq.depth)
-    nan_d = jnp.full_like(vq.depth, jnp.nan)
-    b = fj(jax.random.PRNGKey(1), src * np.nan, dst, jnp.ones(30, bool), nan_d)
-    assert fj._cache_size() == n0 + 1
+    cfg = pose.RansacConfig(min_inliers=3, min_inlier_fraction=0.0, top_k=16)
+    src, dst, valid = _padded(*_correspondences(pair, 20, 10))
+    a = _verified_ransac(jax.random.PRNGKey(0), jax.random.PRNGKey(0), src, dst, valid, vq, vr,
+                         cfg, VerifyConfig())
+    n = _verified_ransac._cache_size()
+    nan_q = View(jnp.full_like(vq.depth, jnp.nan), vq.mask, vq.K, vq.gray)
+    b = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(1), src * np.nan, dst, valid,
+                         nan_q, vr, cfg, VerifyConfig())
+    assert _verified_ransac._cache_size() == n
     for r in (a, b):
         assert np.all(np.isfinite(np.asarray(r.T))) and np.isfinite(float(r.confidence))
-    assert not bool(b.valid)
+    assert bool(a.valid) and not bool(b.valid)
 
 
 def test_perturbation_rotations_are_the_stated_turns():

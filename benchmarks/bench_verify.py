@@ -1,5 +1,6 @@
 """Per-pair cost of the verified pose stage: match-only RANSAC, + dense verification,
-+ geometric hypotheses, + the local search around the best candidates, side by side with
++ geometric hypotheses, + the local search around the best candidates, + the pattern search
+on the dense score (the default), side by side with
 Open3D's correspondence RANSAC + point-to-point ICP (the closest reference: hypotheses from
 matches, refined on the dense clouds).
 
@@ -78,9 +79,11 @@ def main(argv=None):
         return lambda: jax.block_until_ready(f(*args))
 
     rows = {"match-only RANSAC": variant(None),
-            "+ dense verification": variant(VerifyConfig(geometric=0, perturb_top=0)),
-            "+ geometric hypotheses": variant(VerifyConfig(perturb_top=0)),
-            "+ local search (the default)": variant(VerifyConfig())}
+            "+ dense verification": variant(VerifyConfig(geometric=0, perturb_top=0,
+                                                         climb_rounds=0)),
+            "+ geometric hypotheses": variant(VerifyConfig(perturb_top=0, climb_rounds=0)),
+            "+ local search": variant(VerifyConfig(climb_rounds=0)),
+            "+ pattern search (the default)": variant(VerifyConfig())}
     res = {k: _median(fn, a.repeats) / a.pairs * 1e3 for k, fn in rows.items()}
 
     try:
@@ -129,7 +132,7 @@ def main(argv=None):
         print(f"| {k} | {v:.1f} | {v / base_ms:.2f} |")
     if "Open3D RANSAC + ICP (reference)" in res:
         o = res["Open3D RANSAC + ICP (reference)"]
-        print(f"ours (default, verified) / Open3D: {res['+ geometric hypotheses (default)'] / o:.1f}x the time")
+        print(f"ours (default, verified) / Open3D: {res['+ pattern search (the default)'] / o:.1f}x the time")
 
 
 if __name__ == "__main__":

@@ -266,12 +266,23 @@ class Verifier(NamedTuple):
       ``perturb_top`` best candidates (after the first ranking; e.g. small rotations, each
       re-aligned by ICP). Its poses join the pool and are scored like the others.
     perturb_top: how many of the best candidates ``perturb`` receives (0 = no local search).
+    climb: optional ``climb(T [n, 4, 4]) -> [n, 4, 4]``: the last stage, on the
+      ``climb_top`` best candidates of the whole pool (after the local search): each moved
+      to a better-scoring pose nearby (e.g. a pattern search on the dense score). The
+      climbed poses join the pool and are scored like the others.
+    climb_top: how many of the best candidates ``climb`` receives (0 = none).
+    climb_score: a climbed pose passes only with at least this confidence, with or without
+      match support (``strong`` does not apply to it): a search that maximised the score
+      lifts wrong poses too.
     """
     score: Callable
     refine: Callable
     hypotheses: Optional[jax.Array]
     perturb: Optional[Callable] = None
     perturb_top: int = 0
+    climb: Optional[Callable] = None
+    climb_top: int = 0
+    climb_score: float = 1.0
 
 
 def _msac_hypotheses(key, src, dst, valid, valid_s, cfg: RansacConfig):
@@ -362,13 +373,16 @@ def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig,
         Tr = verify.refine(Tk)                    # [K', 4, 4], K' a multiple of K
         Tk, cand_ok = Tr, jnp.tile(cand_ok, Tr.shape[0] // Tk.shape[0])
 
-        def evaluate(Tk, cand_ok):
+        def evaluate(Tk, cand_ok, climbed=False):
             cand_ok = cand_ok & jnp.all(jnp.isfinite(Tk), (-2, -1))
             inl_k = valid[None] & (_residuals_sq(Tk, src[None], dst[None]) < th2)   # [K, N]
             num_k = jnp.sum(inl_k, -1).astype(jnp.int32)
             rank, conf_k, acc_k, strong_k = verify.score(Tk, num_k / nv)
             support_k = supported(num_k)
             spans_k = jax.vmap(lambda i: span_ratio(src, i, valid))(inl_k) >= cfg.min_span
+            if climbed:                   # a search that maximised the score: stricter
+                acc_k = acc_k & (conf_k >= verify.climb_score)
+                strong_k = acc_k
             strong_k = strong_k & acc_k
             # candidates that pass every acceptance test rank above all others
             passes = acc_k & ((support_k & spans_k) | strong_k)
@@ -384,6 +398,11 @@ def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig,
             Tp = verify.perturb(pool[0][top_i])
             reps = Tp.shape[0] // n_top
             more = evaluate(Tp, jnp.repeat(jnp.isfinite(top_o), reps))
+            pool = tuple(jnp.concatenate([a, b], 0) for a, b in zip(pool, more))
+        if verify.climb is not None and verify.climb_top > 0:
+            n_top = min(verify.climb_top, pool[0].shape[0])
+            top_o, top_i = jax.lax.top_k(pool[4], n_top)
+            more = evaluate(verify.climb(pool[0][top_i]), jnp.isfinite(top_o), climbed=True)
             pool = tuple(jnp.concatenate([a, b], 0) for a, b in zip(pool, more))
         Tk, cand_ok, inl_k, num_k, order, conf_k, acc_k, support_k, spans_k, strong_k = pool
         best = jnp.argmax(order)

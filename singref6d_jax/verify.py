@@ -38,7 +38,11 @@ candidates are turned by small rotations (about each axis of the reference camer
 the reference object's centroid, both signs, a few angles) and each is re-aligned by ICP.
 ICP from a grid rotation stops in the basin it started in, often 5-15 degrees off, where
 the texture does not agree yet; the perturbed copies reach the neighbouring basins, and the
-dense score (now with the texture) picks among them.
+dense score (now with the texture) picks among them. Last, the best candidates of the whole
+pool climb the dense score itself (:func:`climb`, a pattern search over small turns and
+shifts with shrinking steps): at large gaps ICP aligns surfaces that overlap only in part,
+while the score is what decides acceptance. The search scores its own sample of points, and
+a climbed pose must reach the stricter ``climb_score``: the search lifts wrong poses too.
 
 Everything is static-shaped and unbatched (``vmap`` for batches), jit-compiled with the
 rest of the pose stage. Used through :func:`make_verifier` by
@@ -121,6 +125,17 @@ class VerifyConfig:
       reference object's centroid (``6 * len(perturb_angles)`` copies), then re-aligned by
       ``perturb_icp_iters`` ICP iterations; the copies join the candidate pool.
     perturb_icp_iters: ICP iterations on each perturbed copy.
+    climb_top: how many of the best candidates of the whole pool (after the local search)
+      the pattern search below starts from.
+    climb_rounds: rounds of a pattern search on the dense score that ends the local search
+      (0 = off): each of the ``climb_top`` best candidates is turned by
+      ``+-climb_angle`` degrees about each axis of the reference camera through the
+      reference object's centroid and shifted by ``+-climb_shift`` of the object size along
+      each axis (12 neighbours); the best neighbour is kept when it scores higher, otherwise
+      both steps are halved. ICP aligns surfaces, which at large viewpoint gaps overlap only
+      in part and pull the pose off; the search climbs the score that decides acceptance.
+      The climbed poses join the pool.
+    climb_angle, climb_shift: the first steps of the pattern search.
 
     The defaults of ``min_score``, ``strong_score`` and the local search were chosen on the
     viewpoint-gap preset (``benchmarks/RESULTS.md``, issue #13) as the largest AR at large
@@ -130,7 +145,13 @@ class VerifyConfig:
     one seed-1 pose false-valid); those of ``center_push``, ``coarse_icp_iters``
     and ``coarse_icp_dist`` (before: plain centroids, 3 steps, 10 tolerances) as the most
     grid candidates within 15-30 degrees of the truth after the coarse ranking at 60-90
-    degrees, then checked for AR and false-valid poses on both synthetic sets.
+    degrees, then checked for AR and false-valid poses on both synthetic sets; those of the
+    pattern search (``climb_*``) from an offline replay of the pose stage on both synthetic
+    sets (viewpoint-gap seeds 0 and 1): ``climb_score`` 0.27 left 2 false-valid poses on
+    seed 1 (confidence 0.28 and 0.30), 0.31 none on either seed or the default set. At
+    X 90° the true pose itself scores 0.17-0.49 for the boxes and 0.24-0.35 for the
+    cylinders (normalised by the visible fraction 0.24-0.71): candidates 10-15° off score
+    far less, which is what the search recovers.
     """
     num_points: int = 256
     depth_tolerance: float = 0.03
@@ -154,6 +175,11 @@ class VerifyConfig:
     perturb_top: int = 8
     perturb_angles: tuple = (5.0, 10.0, 20.0)
     perturb_icp_iters: int = 5
+    climb_top: int = 48
+    climb_rounds: int = 10
+    climb_score: float = 0.31
+    climb_angle: float = 4.0
+    climb_shift: float = 0.04
 
     def __post_init__(self):
         if self.num_points < 8:
@@ -191,6 +217,17 @@ class VerifyConfig:
                 or not all(isinstance(a, (int, float)) and 0 < a < 180 for a in angles)):
             raise ValueError(f"perturb_angles: got {angles!r}, expected a tuple of angles in "
                              "degrees in (0, 180)")
+        if self.climb_top < 0:
+            raise ValueError(f"climb_top: got {self.climb_top}, expected >= 0")
+        if self.climb_rounds < 0:
+            raise ValueError(f"climb_rounds: got {self.climb_rounds}, expected >= 0 (0 = off)")
+        if not 0.0 <= self.climb_score <= 1.0:
+            raise ValueError(f"climb_score: got {self.climb_score}, expected a value in [0, 1]")
+        if not 0 < self.climb_angle < 90:
+            raise ValueError(f"climb_angle: got {self.climb_angle}, expected degrees in (0, 90)")
+        if not 0 < self.climb_shift < 1:
+            raise ValueError(f"climb_shift: got {self.climb_shift}, expected a fraction of the "
+                             "object size in (0, 1)")
         if self.perturb_top and not angles:
             raise ValueError("perturb_angles: got (), expected at least one angle with "
                              f"perturb_top={self.perturb_top} (perturb_top=0 turns the local "
@@ -398,6 +435,56 @@ def geometric_hypotheses(q: _Side, r: _Side, tol, size, cfg: VerifyConfig):
     return icp(T, q.pts, q.ok, r.pts, r.ok, iters=cfg.geometric_icp_iters, max_dist=3.0 * tol)
 
 
+# the generators of rotations about the x, y and z axes ([3, 3, 3])
+_AXES = np.stack([np.cross(np.eye(3), e) for e in np.eye(3)]).astype(np.float32)
+
+
+def climb(T, q: _Side, r: _Side, tol, size, cfg: VerifyConfig):
+    """Pattern search on the dense score from each of ``T`` (``[n, 4, 4]``, query ->
+    reference): ``cfg.climb_rounds`` rounds over the 12 neighbours of the current pose
+    (turns by the angle step about the reference camera's axes through the reference
+    object's centroid, shifts by the translation step along them); a better neighbour is
+    taken, otherwise both steps halve. Returns ``[n, 4, 4]``."""
+    c = _centroid(r.pts, r.ok)
+    K = jnp.asarray(_AXES)                                                  # [3, 3, 3]
+    K2 = jnp.einsum("aij,ajk->aik", K, K)
+    sign = jnp.asarray([1.0, -1.0], jnp.float32)
+    eye3 = jnp.eye(3, dtype=jnp.float32)
+
+    def neighbours(T, a, t):                                     # -> [n, 12, 4, 4]
+        th = a[:, None, None] * sign[None, None, :]                          # [n, 1, 2]
+        th = jnp.broadcast_to(th, (a.shape[0], 3, 2))
+        R = (eye3 + jnp.sin(th)[..., None, None] * K[None, :, None]
+             + (1.0 - jnp.cos(th))[..., None, None] * K2[None, :, None])     # [n, 3, 2, 3, 3]
+        R = R.reshape(-1, 6, 3, 3)
+        turn = se3(R, c - jnp.einsum("npij,j->npi", R, c))
+        d = (t[:, None, None, None] * sign[None, None, :, None]
+             * eye3[None, :, None, :]).reshape(-1, 6, 3)                     # [n, 6, 3]
+        shift = se3(jnp.broadcast_to(eye3, d.shape[:2] + (3, 3)), d)
+        D = jnp.concatenate([turn, shift], 1)                                # [n, 12, 4, 4]
+        return jnp.einsum("nkij,njl->nkil", D, T)
+
+    def score(T):
+        return _score(T.reshape(-1, 4, 4), q, r, tol, cfg)[0].reshape(T.shape[:-2])
+
+    def step(_, carry):
+        T, s, a, t = carry
+        N = neighbours(T, a, t)
+        sN = score(N)                                                        # [n, 12]
+        j = jnp.argmax(sN, 1)
+        best = jnp.take_along_axis(sN, j[:, None], 1)[:, 0]
+        up = best > s
+        Tn = jnp.take_along_axis(N, j[:, None, None, None], 1)[:, 0]
+        return (jnp.where(up[:, None, None], Tn, T), jnp.where(up, best, s),
+                jnp.where(up, a, 0.5 * a), jnp.where(up, t, 0.5 * t))
+
+    n = T.shape[0]
+    a0 = jnp.full((n,), np.radians(cfg.climb_angle), jnp.float32)
+    t0 = jnp.full((n,), cfg.climb_shift, jnp.float32) * size
+    T, *_ = jax.lax.fori_loop(0, cfg.climb_rounds, step, (T, score(T[:, None])[:, 0], a0, t0))
+    return T
+
+
 def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig) -> Verifier:
     """A :class:`~singref6d_jax.pose.Verifier` of query->reference poses for one pair."""
     kq, kr = jax.random.split(key)
@@ -431,6 +518,14 @@ def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig) -> Verifie
                    max_dist=3.0 * tol)
 
     hyp = geometric_hypotheses(q, r, tol, size, cfg) if cfg.geometric else None
+    if cfg.climb_rounds:
+        # the pattern search climbs the score of its own sample of points, so that the
+        # score that accepts its result is not the one it maximised
+        kq2, kr2 = jax.random.split(jax.random.fold_in(key, 2))
+        qc, rc = _side(kq2, view_q, cfg), _side(kr2, view_r, cfg)
     return Verifier(score=score, refine=refine, hypotheses=hyp,
                     perturb=perturb if cfg.perturb_top else None,
-                    perturb_top=cfg.perturb_top)
+                    perturb_top=cfg.perturb_top,
+                    climb=(lambda T: climb(T, qc, rc, tol, size, cfg)) if cfg.climb_rounds else None,
+                    climb_top=cfg.climb_top if cfg.climb_rounds else 0,
+                    climb_score=cfg.climb_score)

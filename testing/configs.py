@@ -5,9 +5,10 @@
 * :data:`TINY_SCALER`: narrow token scalers for :data:`TINY_DAV2` (``token_dim`` 32).
 * :data:`TINY_LOFTR`: LoFTR with widths 16/24/32, one self/cross pair of 2 heads, 64 slots.
 * :data:`FAST_VERIFY`: the dense check of every hypothesis without the geometric hypotheses
-  and the local search (``verify.VerifyConfig(geometric=0, perturb_top=0)``), for tests of
-  what surrounds the pose stage (evaluation bookkeeping, pipeline composition with random
-  weights): those two stages are most of the verified stage's compile and run time, and
+  and the local search with its pattern search
+  (``verify.VerifyConfig(geometric=0, perturb_top=0, climb_rounds=0)``), for tests of what
+  surrounds the pose stage (evaluation bookkeeping, pipeline composition with random
+  weights): those stages are most of the verified stage's compile and run time, and
   ``tests/test_verify.py`` and the default-config pipeline, demo and CLI tests cover them.
 * :data:`SMALL_LOFTR`: the reduced-width LoFTR architecture of the kornia parity tests
   (``initial_dim`` 32, ``block_dims`` 32/48/64, the released transformer depths); the
@@ -39,4 +40,4 @@ TINY_LOFTR = LoFTRConfig(initial_dim=16, block_dims=(16, 24, 32), coarse_nhead=2
 
 SMALL_LOFTR = LoFTRConfig(initial_dim=32, block_dims=(32, 48, 64))
 
-FAST_VERIFY = VerifyConfig(geometric=0, perturb_top=0)
+FAST_VERIFY = VerifyConfig(geometric=0, perturb_top=0, climb_rounds=0)

@@ -173,7 +173,7 @@ def test_verification_rejects_when_no_hypothesis_fits(pair):
     assert bool(res.valid) and int(res.status) == status.OK
     assert float(jnp.rad2deg(rotation_error(res.T, jnp.asarray(pair.T_q2r)))) < 10.0
     assert float(res.confidence) >= VerifyConfig().strong_score
-    assert int(res.num_inliers) == 0                     # none of the flipped matches
+    assert int(res.num_inliers) < cfg.min_inliers        # no support from the flipped matches
 
 
 def test_geometric_hypotheses_and_icp_recover_a_pose_without_matches(pair):
@@ -282,6 +282,50 @@ def test_local_search_recovers_a_pose_turned_off_by_twelve_degrees(pair):
     eb = float(jnp.rad2deg(rotation_error(Tp[best], gt)))
     assert e0 == pytest.approx(12.0, abs=0.1)
     assert eb < 6.0 and float(cp[best]) > float(c0[0])
+
+
+def test_pattern_search_climbs_to_the_pose_from_eight_degrees_off(pair):
+    """The last stage of the local search: a candidate 8° and 1 cm off climbs the dense
+    score (on its own sample of points) to within 2.5° of the truth and half the offset,
+    scoring higher."""
+    vq, vr = _views(pair)
+    cfg = VerifyConfig(geometric=0, perturb_top=0, climb_rounds=10)
+
+    @jax.jit
+    def climbed_and_scores(vq, vr, T_off):
+        ver = make_verifier(jax.random.PRNGKey(0), vq, vr, cfg)
+        Tc = ver.climb(T_off)
+        return Tc, ver.score(T_off, jnp.zeros(1))[1], ver.score(Tc, jnp.zeros(1))[1]
+
+    ver = make_verifier(jax.random.PRNGKey(0), vq, vr, cfg)
+    assert ver.climb_top == cfg.climb_top and ver.climb_score == cfg.climb_score
+    assert make_verifier(jax.random.PRNGKey(0), vq, vr, VerifyConfig(climb_rounds=0)).climb is None
+    T = np.asarray(pair.T_q2r, np.float64)
+    c = (T[:3, :3] @ pair.query.T_m2c[:3, 3] + T[:3, 3])     # object centre, reference camera
+    off = np.eye(4)
+    off[:3, :3] = Rotation.from_rotvec(np.deg2rad(8.0) * np.array([0.8, 0.0, 0.6])).as_matrix()
+    off[:3, 3] = c - off[:3, :3] @ c + np.array([0.01, 0.0, 0.0])
+    T_off = jnp.asarray((off @ T)[None], jnp.float32)
+    gt = jnp.asarray(pair.T_q2r)
+    Tc, c0, cc = climbed_and_scores(vq, vr, T_off)
+    assert Tc.shape == (1, 4, 4) and np.all(np.isfinite(np.asarray(Tc)))
+    assert float(jnp.rad2deg(rotation_error(T_off[0], gt))) == pytest.approx(8.0, abs=0.1)
+    assert float(jnp.rad2deg(rotation_error(Tc[0], gt))) < 2.5
+    cq = jnp.asarray(pair.query.T_m2c[:3, 3], jnp.float32)  # object centre, query camera
+    moved = lambda T: T[:3, :3] @ cq + T[:3, 3]                      # noqa: E731
+    e_start = float(jnp.linalg.norm(moved(T_off[0]) - moved(gt)))
+    e_end = float(jnp.linalg.norm(moved(Tc[0]) - moved(gt)))
+    print(f"object centre off by {e_start * 1000:.1f} mm -> {e_end * 1000:.1f} mm")
+    assert e_start == pytest.approx(0.01, abs=1e-4) and e_end < 0.5 * e_start
+    assert float(cc[0]) > float(c0[0])
+
+
+@pytest.mark.parametrize("kw", [dict(climb_top=-1), dict(climb_rounds=-1), dict(climb_score=1.5),
+                                dict(climb_angle=0.0), dict(climb_angle=120.0),
+                                dict(climb_shift=0.0), dict(climb_shift=2.0)])
+def test_verify_config_rejects_bad_pattern_search(kw):
+    with pytest.raises(ValueError, match="climb"):
+        VerifyConfig(**kw)
 
 
 @pytest.mark.parametrize("kw", [dict(center_push=-0.1), dict(center_push=1.5),

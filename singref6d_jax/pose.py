@@ -381,9 +381,9 @@ def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig,
             support_k = supported(num_k)
             spans_k = jax.vmap(lambda i: span_ratio(src, i, valid))(inl_k) >= cfg.min_span
             if climbed:                   # a search that maximised the score: stricter
-                acc_k = acc_k & (conf_k >= verify.climb_score)
-                strong_k = acc_k
-            strong_k = strong_k & acc_k
+                acc_k = strong_k = acc_k & (conf_k >= verify.climb_score)
+            else:
+                strong_k = strong_k & acc_k
             # candidates that pass every acceptance test rank above all others
             passes = acc_k & ((support_k & spans_k) | strong_k)
             order = jnp.where(cand_ok, rank + 4.0 * passes, -jnp.inf)

@@ -518,14 +518,18 @@ def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig) -> Verifie
                    max_dist=3.0 * tol)
 
     hyp = geometric_hypotheses(q, r, tol, size, cfg) if cfg.geometric else None
+    climber = None
     if cfg.climb_rounds:
         # the pattern search climbs the score of its own sample of points, so that the
         # score that accepts its result is not the one it maximised
         kq2, kr2 = jax.random.split(jax.random.fold_in(key, 2))
         qc, rc = _side(kq2, view_q, cfg), _side(kr2, view_r, cfg)
+
+        def climber(T):
+            return climb(T, qc, rc, tol, size, cfg)
+
     return Verifier(score=score, refine=refine, hypotheses=hyp,
                     perturb=perturb if cfg.perturb_top else None,
-                    perturb_top=cfg.perturb_top,
-                    climb=(lambda T: climb(T, qc, rc, tol, size, cfg)) if cfg.climb_rounds else None,
-                    climb_top=cfg.climb_top if cfg.climb_rounds else 0,
+                    perturb_top=cfg.perturb_top, climb=climber,
+                    climb_top=cfg.climb_top if climber is not None else 0,
                     climb_score=cfg.climb_score)

@@ -271,9 +271,10 @@ class Verifier(NamedTuple):
       to a better-scoring pose nearby (e.g. a pattern search on the dense score). The
       climbed poses join the pool and are scored like the others.
     climb_top: how many of the best candidates ``climb`` receives (0 = none).
-    climb_score: a climbed pose passes only with at least this confidence, with or without
-      match support (``strong`` does not apply to it): a search that maximised the score
-      lifts wrong poses too.
+    climb_check: ``climb_check(T [n, 4, 4]) -> [n] bool``, required with ``climb``: whether
+      a climbed pose passes, with or without match support (``accept`` must hold too;
+      ``strong`` does not apply to it). A search that maximised the score lifts wrong poses
+      too, so this should be a separate test (e.g. the dense score on a fresh sample).
     """
     score: Callable
     refine: Callable
@@ -282,7 +283,7 @@ class Verifier(NamedTuple):
     perturb_top: int = 0
     climb: Optional[Callable] = None
     climb_top: int = 0
-    climb_score: float = 1.0
+    climb_check: Optional[Callable] = None
 
 
 def _msac_hypotheses(key, src, dst, valid, valid_s, cfg: RansacConfig):
@@ -381,7 +382,7 @@ def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig,
             support_k = supported(num_k)
             spans_k = jax.vmap(lambda i: span_ratio(src, i, valid))(inl_k) >= cfg.min_span
             if climbed:                   # a search that maximised the score: stricter
-                acc_k = strong_k = acc_k & (conf_k >= verify.climb_score)
+                acc_k = strong_k = acc_k & verify.climb_check(Tk)
             else:
                 strong_k = strong_k & acc_k
             # candidates that pass every acceptance test rank above all others
@@ -400,6 +401,9 @@ def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig,
             more = evaluate(Tp, jnp.repeat(jnp.isfinite(top_o), reps))
             pool = tuple(jnp.concatenate([a, b], 0) for a, b in zip(pool, more))
         if verify.climb is not None and verify.climb_top > 0:
+            if verify.climb_check is None:
+                raise ValueError("verify.climb_check: got None, expected a callable "
+                                 "(T [n, 4, 4]) -> [n] bool that accepts climbed poses")
             n_top = min(verify.climb_top, pool[0].shape[0])
             top_o, top_i = jax.lax.top_k(pool[4], n_top)
             more = evaluate(verify.climb(pool[0][top_i]), jnp.isfinite(top_o), climbed=True)

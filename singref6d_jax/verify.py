@@ -42,7 +42,10 @@ dense score (now with the texture) picks among them. Last, the best candidates o
 pool climb the dense score itself (:func:`climb`, a pattern search over small turns and
 shifts with shrinking steps): at large gaps ICP aligns surfaces that overlap only in part,
 while the score is what decides acceptance. The search scores its own sample of points, and
-a climbed pose must reach the stricter ``climb_score``: the search lifts wrong poses too.
+a climbed pose is accepted only by the score on a third, larger sample (``check_points``):
+the search lifts wrong poses too, and the pool's ranking, which picks the best of many noisy
+scores, biases the winner's score on the first sample upwards (on a fresh sample many wrong
+winners lose a third of their score or more; right ones keep theirs).
 
 Everything is static-shaped and unbatched (``vmap`` for batches), jit-compiled with the
 rest of the pose stage. Used through :func:`make_verifier` by
@@ -136,6 +139,16 @@ class VerifyConfig:
       in part and pull the pose off; the search climbs the score that decides acceptance.
       The climbed poses join the pool.
     climb_angle, climb_shift: the first steps of the pattern search.
+    check_points: the climbed poses are accepted by the score on a fresh sample of this many
+      object points per view (independent of the ranking's and the search's samples).
+    climb_score, climb_visible: a climbed pose passes (with or without match support; the
+      ``strong_score`` and visible-point tests do not apply to it) only when, on that fresh
+      sample, its confidence is at least ``climb_score`` and its visible-normalised score
+      (as for ``visible_score``) at least ``climb_visible``. Right poses at large gaps
+      score low but agree where they predict the other view sees the object; the wrong
+      winners of the viewpoint-gap preset (seeds 0 and 1) and of the default synthetic set,
+      replayed with every climbed pose accepted, reach 0.25 fresh confidence but at most
+      0.27 visible-normalised.
 
     The defaults of ``min_score``, ``strong_score`` and the local search were chosen on the
     viewpoint-gap preset (``benchmarks/RESULTS.md``, issue #13) as the largest AR at large
@@ -146,12 +159,15 @@ class VerifyConfig:
     and ``coarse_icp_dist`` (before: plain centroids, 3 steps, 10 tolerances) as the most
     grid candidates within 15-30 degrees of the truth after the coarse ranking at 60-90
     degrees, then checked for AR and false-valid poses on both synthetic sets; those of the
-    pattern search (``climb_*``) from an offline replay of the pose stage on both synthetic
-    sets (viewpoint-gap seeds 0 and 1): ``climb_score`` 0.27 left 2 false-valid poses on
-    seed 1 (confidence 0.28 and 0.30), 0.31 none on either seed or the default set. At
-    X 90° the true pose itself scores 0.17-0.49 for the boxes and 0.24-0.35 for the
-    cylinders (normalised by the visible fraction 0.24-0.71): candidates 10-15° off score
-    far less, which is what the search recovers.
+    pattern search (``climb_*``, ``check_points``) from an offline replay of the pose stage
+    on both synthetic sets (viewpoint-gap seeds 0 and 1). Accepted by the first sample's
+    confidence instead, climbed poses needed 0.31 to keep both seeds free of false-valid
+    poses (0.27 left two on seed 1, at 0.28 and 0.30); with the fresh-sample test
+    X 90° has 5 and 7 valid pairs of 12 (seeds 0 and 1; before 3 and 4) and Z 90° 11 and 10
+    (before 8 and 10), none false-valid. At X 90° the
+    true pose itself scores 0.17-0.49 for the boxes and 0.24-0.35 for the cylinders
+    (normalised by the visible fraction 0.24-0.71): candidates 10-15° off score far less,
+    which is what the search recovers.
     """
     num_points: int = 256
     depth_tolerance: float = 0.03
@@ -177,9 +193,11 @@ class VerifyConfig:
     perturb_icp_iters: int = 5
     climb_top: int = 48
     climb_rounds: int = 10
-    climb_score: float = 0.31
     climb_angle: float = 4.0
     climb_shift: float = 0.04
+    check_points: int = 1024
+    climb_score: float = 0.18
+    climb_visible: float = 0.35
 
     def __post_init__(self):
         if self.num_points < 8:
@@ -223,6 +241,11 @@ class VerifyConfig:
             raise ValueError(f"climb_rounds: got {self.climb_rounds}, expected >= 0 (0 = off)")
         if not 0.0 <= self.climb_score <= 1.0:
             raise ValueError(f"climb_score: got {self.climb_score}, expected a value in [0, 1]")
+        if not 0.0 <= self.climb_visible <= 1.0:
+            raise ValueError(f"climb_visible: got {self.climb_visible}, expected a value in "
+                             "[0, 1]")
+        if self.check_points < 8:
+            raise ValueError(f"check_points: got {self.check_points}, expected >= 8")
         if not 0 < self.climb_angle < 90:
             raise ValueError(f"climb_angle: got {self.climb_angle}, expected degrees in (0, 90)")
         if not 0 < self.climb_shift < 1:
@@ -387,8 +410,8 @@ class _Side(NamedTuple):
     gray: Optional[jax.Array]
 
 
-def _side(key, view: View, cfg: VerifyConfig) -> _Side:
-    pts, ok, uv = object_points(key, view, cfg.num_points)
+def _side(key, view: View, cfg: VerifyConfig, num: Optional[int] = None) -> _Side:
+    pts, ok, uv = object_points(key, view, cfg.num_points if num is None else num)
     if view.gray is None or not cfg.photometric:
         return _Side(pts, ok, None, view, None)
     g = _texture(view, cfg.blur)
@@ -518,18 +541,28 @@ def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig) -> Verifie
                    max_dist=3.0 * tol)
 
     hyp = geometric_hypotheses(q, r, tol, size, cfg) if cfg.geometric else None
-    climber = None
+    climber = check = None
     if cfg.climb_rounds:
-        # the pattern search climbs the score of its own sample of points, so that the
-        # score that accepts its result is not the one it maximised
+        # the pattern search climbs the score of its own sample of points, and its results
+        # are accepted by the score on a third, larger one: the pool's ranking picks the
+        # best of many noisy scores of the first sample (and the search the best of its
+        # own), so on either sample a wrong pose's score is biased upwards
         kq2, kr2 = jax.random.split(jax.random.fold_in(key, 2))
         qc, rc = _side(kq2, view_q, cfg), _side(kr2, view_r, cfg)
+        kq3, kr3 = jax.random.split(jax.random.fold_in(key, 3))
+        qf, rf = (_side(kq3, view_q, cfg, cfg.check_points),
+                  _side(kr3, view_r, cfg, cfg.check_points))
+        enough_f = enough & (jnp.sum(qf.ok) >= 8) & (jnp.sum(rf.ok) >= 8)
 
         def climber(T):
             return climb(T, qc, rc, tol, size, cfg)
+
+        def check(T):
+            c, vis, _ = _score(T, qf, rf, tol, cfg)
+            return enough_f & (c >= cfg.climb_score) & (vis >= cfg.climb_visible)
 
     return Verifier(score=score, refine=refine, hypotheses=hyp,
                     perturb=perturb if cfg.perturb_top else None,
                     perturb_top=cfg.perturb_top, climb=climber,
                     climb_top=cfg.climb_top if climber is not None else 0,
-                    climb_score=cfg.climb_score)
+                    climb_check=check)

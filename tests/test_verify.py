@@ -298,7 +298,7 @@ def test_pattern_search_climbs_to_the_pose_from_eight_degrees_off(pair):
         return Tc, ver.score(T_off, jnp.zeros(1))[1], ver.score(Tc, jnp.zeros(1))[1]
 
     ver = make_verifier(jax.random.PRNGKey(0), vq, vr, cfg)
-    assert ver.climb_top == cfg.climb_top and ver.climb_score == cfg.climb_score
+    assert ver.climb_top == cfg.climb_top and callable(ver.climb_check)
     assert make_verifier(jax.random.PRNGKey(0), vq, vr, VerifyConfig(climb_rounds=0)).climb is None
     T = np.asarray(pair.T_q2r, np.float64)
     c = (T[:3, :3] @ pair.query.T_m2c[:3, 3] + T[:3, 3])     # object centre, reference camera
@@ -320,11 +320,37 @@ def test_pattern_search_climbs_to_the_pose_from_eight_degrees_off(pair):
     assert float(cc[0]) > float(c0[0])
 
 
-@pytest.mark.parametrize("kw", [dict(climb_top=-1), dict(climb_rounds=-1), dict(climb_score=1.5),
-                                dict(climb_angle=0.0), dict(climb_angle=120.0),
-                                dict(climb_shift=0.0), dict(climb_shift=2.0)])
-def test_verify_config_rejects_bad_pattern_search(kw):
-    with pytest.raises(ValueError, match="climb"):
+def test_climbed_poses_are_accepted_by_a_fresh_sample(pair):
+    """A climbed pose passes by the dense score on a third, larger sample of points: the
+    true pose does, the 180°-flipped and the mirrored ones do not, and the thresholds are
+    what decides (at 1 nothing passes)."""
+    vq, vr = _views(pair)
+    Ts = jnp.asarray(_wrong_hypotheses(pair))
+
+    @partial(jax.jit, static_argnames=("cfg",))
+    def checks(vq, vr, Ts, cfg):
+        return make_verifier(jax.random.PRNGKey(0), vq, vr, cfg).climb_check(Ts)
+
+    cfg = VerifyConfig(geometric=0, perturb_top=0)
+    assert cfg.check_points > cfg.num_points
+    assert np.asarray(checks(vq, vr, Ts, cfg)).tolist() == [True, False, False]
+    strict = VerifyConfig(geometric=0, perturb_top=0, climb_score=1.0)
+    assert not np.asarray(checks(vq, vr, Ts, strict)).any()
+    assert make_verifier(jax.random.PRNGKey(0), vq, vr, VerifyConfig(climb_rounds=0)
+                         ).climb_check is None
+
+
+@pytest.mark.parametrize("kw, name", [(dict(climb_top=-1), "climb_top"),
+                                      (dict(climb_rounds=-1), "climb_rounds"),
+                                      (dict(climb_score=1.5), "climb_score"),
+                                      (dict(climb_visible=-0.1), "climb_visible"),
+                                      (dict(check_points=4), "check_points"),
+                                      (dict(climb_angle=0.0), "climb_angle"),
+                                      (dict(climb_angle=120.0), "climb_angle"),
+                                      (dict(climb_shift=0.0), "climb_shift"),
+                                      (dict(climb_shift=2.0), "climb_shift")])
+def test_verify_config_rejects_bad_pattern_search(kw, name):
+    with pytest.raises(ValueError, match=name):
         VerifyConfig(**kw)
 
 

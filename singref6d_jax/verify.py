@@ -508,13 +508,18 @@ def climb(T, q: _Side, r: _Side, tol, size, cfg: VerifyConfig):
     return T
 
 
+def _enough(q: _Side, r: _Side) -> jax.Array:
+    """Whether both samples hold enough object points (8) for a score to mean anything."""
+    return (jnp.sum(q.ok) >= 8) & (jnp.sum(r.ok) >= 8)
+
+
 def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig) -> Verifier:
     """A :class:`~singref6d_jax.pose.Verifier` of query->reference poses for one pair."""
     kq, kr = jax.random.split(key)
     q, r = _side(kq, view_q, cfg), _side(kr, view_r, cfg)
     size = jnp.maximum(_size(q.pts, q.ok), _size(r.pts, r.ok))
     tol = jnp.maximum(cfg.depth_tolerance * size, cfg.min_tolerance)
-    enough = (jnp.sum(q.ok) >= 8) & (jnp.sum(r.ok) >= 8)
+    enough = _enough(q, r)
 
     def score(T, inlier_fraction):
         c, vis, vmin = _score(T, q, r, tol, cfg)
@@ -552,7 +557,7 @@ def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig) -> Verifie
         kq3, kr3 = jax.random.split(jax.random.fold_in(key, 3))
         qf, rf = (_side(kq3, view_q, cfg, cfg.check_points),
                   _side(kr3, view_r, cfg, cfg.check_points))
-        enough_f = enough & (jnp.sum(qf.ok) >= 8) & (jnp.sum(rf.ok) >= 8)
+        enough_f = enough & _enough(qf, rf)
 
         def climber(T):
             return climb(T, qc, rc, tol, size, cfg)

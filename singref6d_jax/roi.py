@@ -7,7 +7,8 @@ square box around the mask's bounding box (enlarged by ``margin``), resampled to
 ``K`` gives the same camera-frame points as the full image.
 
 The two pixel helpers every image stage shares live here too: :func:`sample_nearest`
-(crops, depth at matches, the verifier, the match-mask test) and :func:`luma` (the grey
+(crops, depth at matches, the verifier, the match-mask test; :func:`nearest_pixels` +
+:func:`take_nearest` when several images are read at the same points) and :func:`luma` (the grey
 image LoFTR and the photometric check see).
 """
 
@@ -20,7 +21,8 @@ import jax.numpy as jnp
 
 from singref6d_jax.geometry import crop_intrinsics
 
-__all__ = ["Crop", "mask_box", "crop_view", "uncrop_points", "sample_nearest", "luma"]
+__all__ = ["Crop", "mask_box", "crop_view", "uncrop_points", "nearest_pixels", "take_nearest",
+           "sample_nearest", "luma"]
 
 
 class Crop(NamedTuple):
@@ -79,16 +81,48 @@ def _sample_bilinear(img, uu, vv):
     return jnp.stack(out, -1).reshape(uu.shape + (img.shape[-1],))
 
 
+def _nearest_int(x):
+    """``x`` rounded half to even, as int32 (integers pass through)."""
+    x = jnp.asarray(x)
+    if jnp.issubdtype(x.dtype, jnp.floating):
+        x = jax.lax.round(x, jax.lax.RoundingMethod.TO_NEAREST_EVEN)
+    return x.astype(jnp.int32)
+
+
+def nearest_pixels(hw, uu, vv):
+    """The nearest pixels of an ``hw`` = ``(H, W)`` image at source coordinates ``uu``,
+    ``vv`` (any equal shapes; pixel centres at integers): ``(flat, inside)``, the row-major
+    flat index ``row * W + col`` (clamped into the image) and whether the pixel lies in it.
+    Computed once, it serves every image of that size (:func:`take_nearest`)."""
+    H, W = hw
+    col, row = _nearest_int(uu), _nearest_int(vv)
+    inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    flat = jax.lax.clamp(0, row, H - 1) * W + jax.lax.clamp(0, col, W - 1)
+    return flat, inside
+
+
+def take_nearest(img, flat, inside):
+    """``img`` ``[H, W, ...]`` at the pixels of :func:`nearest_pixels` (zero outside the
+    image): ``flat.shape + img.shape[2:]``. One gather of the flattened image (the index is
+    in range by construction), a fraction of the program that 2-D fancy indexing lowers to."""
+    img = jnp.asarray(img)
+    rest = img.shape[2:]
+    rows = img.reshape((img.shape[0] * img.shape[1],) + rest)
+    dims = jax.lax.GatherDimensionNumbers(
+        offset_dims=tuple(range(flat.ndim, flat.ndim + len(rest))), collapsed_slice_dims=(0,),
+        start_index_map=(0,))
+    val = jax.lax.gather(rows, flat[..., None], dims, (1,) + rest,
+                         mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+    keep = jax.lax.broadcast_in_dim(inside, val.shape, tuple(range(flat.ndim)))
+    return jax.lax.select(keep, val, jnp.zeros_like(val))
+
+
 def sample_nearest(img, uu, vv):
     """Nearest-pixel values of ``img`` ``[H, W, ...]`` at source coordinates ``uu``, ``vv``
     (any equal shapes; pixel centres at integers); zero outside the image. Nearest (not
     bilinear) so that values at silhouettes never mix object and background."""
-    H, W = img.shape[:2]
-    col = jnp.round(uu).astype(jnp.int32)
-    row = jnp.round(vv).astype(jnp.int32)
-    inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
-    val = img[jnp.clip(row, 0, H - 1), jnp.clip(col, 0, W - 1)]
-    return jnp.where(inside, val, jnp.zeros((), img.dtype))
+    img = jnp.asarray(img)
+    return take_nearest(img, *nearest_pixels(img.shape[:2], uu, vv))
 
 
 def luma(rgb) -> jax.Array:

@@ -64,7 +64,7 @@ import numpy as np
 
 from singref6d_jax.geometry import backproject_points, project, se3, se3_inverse, transform_points
 from singref6d_jax.pose import Verifier, weighted_procrustes
-from singref6d_jax.roi import sample_nearest
+from singref6d_jax.roi import nearest_pixels, sample_nearest, take_nearest
 
 __all__ = ["VerifyConfig", "View", "object_points", "consistency", "rotation_grid",
            "perturbation_rotations", "geometric_hypotheses", "icp", "make_verifier"]
@@ -332,10 +332,15 @@ def consistency(T_a2b, pts_a, ok_a, view_b: View, tol, gray_a=None, gray_b=None)
     surface, and (given the points' intensities ``gray_a`` ``[M]`` and the image ``gray_b``
     ``[h, w]``) the normalised cross-correlation of the intensities over the consistent
     points (1 without gray images)."""
+    hw = tuple(view_b.mask.shape)
+    for name, img in (("view_b.depth", view_b.depth), ("gray_b", gray_b)):
+        if img is not None and tuple(img.shape) != hw:
+            raise ValueError(f"{name}: got shape {tuple(img.shape)}, expected the mask's {hw}")
     p = transform_points(T_a2b, pts_a[None])                                # [K, M, 3]
     uv, z = project(p, view_b.K)
-    m = sample_nearest(view_b.mask, uv[..., 0], uv[..., 1])
-    d = sample_nearest(view_b.depth, uv[..., 0], uv[..., 1])
+    px = nearest_pixels(view_b.mask.shape, uv[..., 0], uv[..., 1])      # one index, 2-3 images
+    m = take_nearest(view_b.mask, *px)
+    d = take_nearest(view_b.depth, *px)
     front = z > 1e-6
     has_d = d > 0
     ok = ok_a[None]
@@ -345,7 +350,7 @@ def consistency(T_a2b, pts_a, ok_a, view_b: View, tol, gray_a=None, gray_b=None)
     if gray_a is None:
         ncc = jnp.ones(good.shape[:1], jnp.float32)
     else:
-        g = sample_nearest(gray_b, uv[..., 0], uv[..., 1])
+        g = take_nearest(gray_b, *px)
         ncc = _ncc(jnp.broadcast_to(gray_a[None], g.shape), g, good)
     return jnp.sum(good, -1) / n, jnp.sum(bad, -1) / n, ncc
 

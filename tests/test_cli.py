@@ -33,7 +33,8 @@ def _write_pair(d, pair, name):
 
 
 def _run(*args):
-    """The command in a fresh interpreter (``python -m singref6d_jax``): the entry point."""
+    """The command in a fresh interpreter (``python -m singref6d_jax``): the entry point
+    (the other tests call ``cli.main`` in this process, sharing its compiled programs)."""
     return subprocess.run([sys.executable, "-m", "singref6d_jax", *args], capture_output=True,
                           text=True, timeout=600)
 
@@ -64,9 +65,9 @@ def test_pose_single_and_list(files, run):
     d, pairs, fs = files
     f = fs[0]
     out = d / "pose.json"
-    r = _run("pose", "--query", f["query"], "--ref", f["ref"], "--query-mask", f["query_mask"],
-             "--ref-mask", f["ref_mask"], "--camera", f["camera"], "--query-depth",
-             f["query_depth"], "--ref-depth", f["ref_depth"], "--out", str(out))
+    r = run("pose", "--query", f["query"], "--ref", f["ref"], "--query-mask", f["query_mask"],
+            "--ref-mask", f["ref_mask"], "--camera", f["camera"], "--query-depth",
+            f["query_depth"], "--ref-depth", f["ref_depth"], "--out", str(out))
     assert r.returncode == 0, r.stderr
     res = json.loads(out.read_text())
     assert res["valid"] and res["depth"] == "oracle" and res["matcher"] == "sift"
@@ -82,6 +83,20 @@ def test_pose_single_and_list(files, run):
     assert len(many) == 2 and all(m["valid"] for m in many)
     assert all(m["status"] == "ok" and 0.0 < m["confidence"] <= 1.0 for m in many)
     assert "2/2 poses valid" in r.stdout and "failures by status" not in r.stdout
+
+
+def test_entry_point_exit_status_and_messages(files):
+    """``python -m singref6d_jax`` in a fresh interpreter (the entry point; the other tests
+    run the same ``cli.main`` in this process): a missing input exits with status 2 and the
+    command's error naming the file, no traceback."""
+    d, _, fs = files
+    f = fs[0]
+    missing = str(d / "no_such_query.png")
+    r = _run("pose", "--query", missing, "--ref", f["ref"], "--query-mask", f["query_mask"],
+             "--ref-mask", f["ref_mask"], "--camera", f["camera"])
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert f"singref6d pose: error: image not found: {missing}" in r.stderr
+    assert "Traceback" not in r.stderr and r.stdout == ""
 
 
 _ERROR_NUMBER = re.compile(r"(error|err)\W*[-+]?\d|\d\s*(deg|°|mm)\b", re.I)

@@ -65,10 +65,8 @@ def _both(name, *args):
 # ------------------------------------------------------------------ inputs
 
 
-@st.composite
-def cases(draw, min_valid=0.25, shapes=tuple(SHAPES)):
-    shape = draw(st.sampled_from(shapes))
-    seed = draw(st.integers(0, 2 ** 31 - 1))
+def _case(shape, seed, min_valid=0.25):
+    """One random problem: prediction, ground truth, validity, image and intrinsics."""
     rng = np.random.default_rng(seed)
     B, H, W = shape
     gt = rng.uniform(0.5, 3.0, shape)
@@ -84,6 +82,12 @@ def cases(draw, min_valid=0.25, shapes=tuple(SHAPES)):
     K[:, 2, 2] = 1.0
     return {"pred": pred.astype(np.float32), "gt": gt.astype(np.float32), "valid": valid,
             "image": image.astype(np.float32), "K": K.astype(np.float32), "rng": rng}
+
+
+@st.composite
+def cases(draw, min_valid=0.25, shapes=tuple(SHAPES)):
+    shape = draw(st.sampled_from(shapes))
+    return _case(shape, draw(st.integers(0, 2 ** 31 - 1)), min_valid)
 
 
 def _args(c, pred=None, valid=None):
@@ -312,28 +316,49 @@ def _grad_all(name, args):
 GRAD_JIT = {name: _counted_jit("grad_" + name, jax.grad(f)) for name, f in LOSSES.items()}
 
 
-@settings(max_examples=3, deadline=None, derandomize=True)
-@given(cases(shapes=SHAPES[:1]))
-def test_gradients_finite_at_zero_error_masked_pixels_and_empty_masks(c):
+def _degenerate(c):
+    """The prediction/validity combinations every loss must survive: zero error, garbage
+    (NaN / inf) in the masked pixels, an empty mask, and both."""
     g, v = c["gt"], c["valid"]
     # garbage in masked pixels must not leak into values or gradients
     pred_bad = np.where(v, c["pred"], np.float32(np.nan)).astype(np.float32)
     pred_bad[~v & (c["rng"].uniform(size=v.shape) > 0.5)] = np.inf
     empty = np.zeros_like(v)
+    return ((g, v), (pred_bad, v), (c["pred"], empty), (pred_bad, empty))
+
+
+@settings(max_examples=3, deadline=None, derandomize=True)
+@given(cases(shapes=SHAPES[:1]))
+def test_gradients_finite_at_zero_error_masked_pixels_and_empty_masks(c):
+    """Jitted gradients (traced once per shape) on hypothesis' problems; the eager ones are
+    the next test's, on a fixed problem (op-by-op gradients cost seconds each)."""
     for name in LOSSES:
-        for pred, valid in ((g, v), (pred_bad, v), (c["pred"], empty), (pred_bad, empty)):
-            args = (pred, g, valid, c["image"], c["K"])
+        for pred, valid in _degenerate(c):
+            args = (pred, c["gt"], valid, c["image"], c["K"])
             val = _both(name, *args)
             assert np.isfinite(val), name
-            grads = [_grad_all(name, args), np.asarray(GRAD_JIT[name](*args))]
+            gr = np.asarray(GRAD_JIT[name](*args))
             key = ("grad_" + name, tuple(np.shape(a) for a in args))
             assert TRACES[key] == 1
-            for gr in grads:
-                assert np.all(np.isfinite(gr)), name
-                assert np.all(gr[~valid] == 0), name  # masked pixels get no gradient
+            assert np.all(np.isfinite(gr)), name
+            assert np.all(gr[~valid] == 0), name  # masked pixels get no gradient
             if not valid.any():
                 assert val == 0.0, name
         # non-degenerate: a noisy prediction does produce a gradient on valid pixels
+        assert np.abs(np.asarray(GRAD_JIT[name](*_args(c)))).max() > 0, name
+
+
+def test_eager_gradients_equal_jitted_at_masked_pixels_and_empty_masks():
+    """Op-by-op (eager) gradients on a fixed problem: finite, zero at masked pixels, and
+    equal to the jitted ones."""
+    c = _case(SHAPES[0], seed=11)
+    for name in LOSSES:
+        for pred, valid in _degenerate(c):
+            args = (pred, c["gt"], valid, c["image"], c["K"])
+            eager, jitted = _grad_all(name, args), np.asarray(GRAD_JIT[name](*args))
+            assert np.all(np.isfinite(eager)), name
+            assert np.all(eager[~valid] == 0), name
+            np.testing.assert_allclose(eager, jitted, rtol=2e-4, atol=1e-6, err_msg=name)
         assert np.abs(_grad_all(name, _args(c))).max() > 0, name
 
 

@@ -166,7 +166,10 @@ def dav2_outputs(dav2):
     """The photo, both torch outputs and our float32 output, computed once for every
     CPU strategy (float32 does not depend on the strategy)."""
     m, params, cfg = dav2
-    x = _normalized(_photo((266, 364)))                 # 19 x 26 patches, non-square
+    # 13 x 18 patches, non-square. Our bf16 deviation / autocast's (max, mean): 0.55-0.68 /
+    # 0.58-0.73 here, 0.63-0.83 / 0.59-0.73 at 266 x 364 (19 x 26), where torch takes twice
+    # as long
+    x = _normalized(_photo((182, 252)))
     t32, tbf = _torch_f32_and_autocast(m, x)
     o32 = np.asarray(jax.jit(lambda p, x: da.apply(p, cfg, x))(params, jnp.asarray(x)))
     return x, t32, tbf, o32
@@ -235,18 +238,21 @@ def _iou(a, b):
 def loftr_pair(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("loftr")
     # the reduced-width outdoor architecture (testing.configs.SMALL_LOFTR): kornia under
-    # bf16 autocast takes ~18 s on it on a CPU without bf16 units, ~10 minutes at full width
+    # bf16 autocast takes ~5 s on it (192 x 256) on a CPU without bf16 units, minutes at
+    # full width
     km = kornia_loftr(kornia_loftr_config(small=True, thr=0.0), seed=0)
     src = tmp / "outdoor_ds.ckpt"
     torch.save({"state_dict": {f"matcher.{k}": v for k, v in km.state_dict().items()}}, src)
     convert_checkpoint(src, tmp / "loftr.npz", cfg=SMALL_LOFTR)
     params, cfg = load_loftr(tmp / "loftr.npz")
-    # two framings of one photograph (a shift and a zoom), 256 x 320 gray
+    # two framings of one photograph (a shift and a zoom), 192 x 256 gray: 15 coarse matches
+    # in float32, autocast keeps 36 % of them (IoU), our bf16 87-100 % (256 x 320: 25
+    # matches, 44 % / 88-92 %, autocast 60 % slower)
     import cv2
     import skimage.data
     img = cv2.cvtColor(skimage.data.astronaut(), cv2.COLOR_RGB2GRAY)
-    a = cv2.resize(img[40:440, 20:520], (320, 256), interpolation=cv2.INTER_AREA)
-    b = cv2.resize(img[70:430, 70:520], (320, 256), interpolation=cv2.INTER_AREA)
+    a = cv2.resize(img[40:440, 20:520], (256, 192), interpolation=cv2.INTER_AREA)
+    b = cv2.resize(img[70:430, 70:520], (256, 192), interpolation=cv2.INTER_AREA)
     return km, params, cfg, a, b
 
 

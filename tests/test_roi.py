@@ -34,3 +34,32 @@ def test_empty_mask_is_flagged():
     box, valid = mask_box(np.zeros((10, 12), bool))
     assert not bool(valid)
     np.testing.assert_allclose(np.asarray(box), [-0.5, -0.5, 11.5, 9.5])
+
+
+def test_nearest_pixel_sampling_equals_numpy_indexing():
+    """sample_nearest (and nearest_pixels + take_nearest, one index for several images):
+    the value of the pixel whose centre is nearest (half to even), zero outside the image,
+    for scalar and multi-channel images of several dtypes, eager and jitted."""
+    from singref6d_jax.roi import nearest_pixels, sample_nearest, take_nearest
+
+    rng = np.random.default_rng(0)
+    u = rng.uniform(-3.0, 43.0, (3, 40)).astype(np.float32)
+    v = rng.uniform(-3.0, 33.0, (3, 40)).astype(np.float32)
+    u[0, :4] = [0.5, 1.5, -0.5, 39.5]                 # ties round half to even
+    col, row = np.rint(u).astype(int), np.rint(v).astype(int)
+    inside = (col >= 0) & (col < 40) & (row >= 0) & (row < 30)
+    assert 0.05 < (~inside).mean() < 0.5
+    for shape in [(30, 40), (30, 40, 3), (30, 40, 2, 2)]:
+        for dt in (np.float32, np.uint8, bool):
+            img = (rng.uniform(0, 255, shape) > 100) if dt is bool else \
+                rng.uniform(0, 255, shape).astype(dt)
+            want = img[np.clip(row, 0, 29), np.clip(col, 0, 39)]
+            want[~inside] = 0
+            for got in (sample_nearest(img, u, v), jax.jit(sample_nearest)(img, u, v),
+                        take_nearest(img, *nearest_pixels(shape[:2], u, v))):
+                assert got.dtype == img.dtype and got.shape == want.shape
+                np.testing.assert_array_equal(np.asarray(got), want)
+    # integer coordinates are pixel indices as they are
+    idx = np.array([[0, 5, 39, 40]])
+    got = sample_nearest(np.arange(1200.0).reshape(30, 40), idx, np.zeros_like(idx))
+    np.testing.assert_array_equal(np.asarray(got), [[0.0, 5.0, 39.0, 0.0]])

@@ -103,6 +103,12 @@ def test_consistency_counts_free_space_and_silhouette_violations(pair):
     assert float(good[0]) > 0.3 and float(bad[0]) < 0.05
     assert float(g2[0]) < 0.05 and float(b2[0]) > 0.5
     assert float(g3[0]) == 0.0 and float(b3[0]) == 1.0
+    # the view's images are read at the same pixels: their sizes must agree
+    with pytest.raises(ValueError, match=r"view_b.depth: got shape \(60, 80\), expected the "
+                                         r"mask's \(120, 160\)"):
+        consistency(T, pts, ok, vr._replace(depth=vr.depth[::2, ::2]), 0.005)
+    with pytest.raises(ValueError, match=r"gray_b: got shape \(120, 80\)"):
+        consistency(T, pts, ok, vr, 0.005, jnp.zeros(128), vr.gray[:, ::2])
 
 
 def test_object_points_pad_small_masks():

@@ -1,6 +1,6 @@
 """Camera geometry and SE(3) helpers (plain ``jnp``, batched, jit-able, no Flax).
 
-Conventions (see ``DESIGN.md`` §2):
+Conventions (``../shared/DESIGN.md`` §2, from the repository root):
 
 * units are metres and radians;
 * a pose ``T`` is a 4x4 float32 matrix mapping model/object coordinates to camera

@@ -4,7 +4,7 @@ Host-side NumPy in float64; everything in **metres** and **radians** (the BOP to
 works in millimetres: its δ = 15 mm is ``delta=0.015`` here, its model and symmetry
 translations are converted by the loaders).
 
-Definitions (``DESIGN.md`` §7, Hodan et al. ECCV'18/'20, ``bop_toolkit``):
+Definitions (``../shared/DESIGN.md`` §7, Hodan et al. ECCV'18/'20, ``bop_toolkit``):
 
 * **VSD** — render the model depth at the estimated and ground-truth poses, convert the
   estimated, ground-truth and test depth images to distance-from-camera images, estimate

@@ -19,11 +19,12 @@ Parameter tree (names follow the PyTorch module names; ``blocks.3`` -> ``blocks_
     blocks_i/mlp/{w12 [D, 2F], w3 [F, D]}        (ffn="swiglu": vitg, F = 4096)
     norm/{scale, bias} [D]
 
-Numerics that matter for parity (see DESIGN.md §5): LayerNorm eps 1e-6, exact (erf) GELU,
-``q`` scaled by ``head_dim ** -0.5`` before ``q @ k^T``, and the position-embedding
-interpolation -- bicubic with PyTorch's kernel (``A = -0.75``, clamped borders, no
-antialias) and, for the official code, ``scale_factor = ((h + 0.1) / g, (w + 0.1) / g)``
-with PyTorch's scale-factor coordinate map; skipped only for a square ``g x g`` grid.
+Numerics that matter for parity (see ``../shared/DESIGN.md`` §5): LayerNorm eps 1e-6,
+exact (erf) GELU, ``q`` scaled by ``head_dim ** -0.5`` before ``q @ k^T``, and the
+position-embedding interpolation -- bicubic with PyTorch's kernel (``A = -0.75``, clamped
+borders, no antialias) and, for the official code,
+``scale_factor = ((h + 0.1) / g, (w + 0.1) / g)`` with PyTorch's scale-factor coordinate
+map; skipped only for a square ``g x g`` grid.
 """
 
 from __future__ import annotations

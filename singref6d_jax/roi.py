@@ -7,9 +7,9 @@ square box around the mask's bounding box (enlarged by ``margin``), resampled to
 ``K`` gives the same camera-frame points as the full image.
 
 The two pixel helpers every image stage shares live here too: :func:`sample_nearest`
-(crops, depth at matches, the verifier, the match-mask test; :func:`nearest_pixels` +
-:func:`take_nearest` when several images are read at the same points) and :func:`luma` (the grey
-image LoFTR and the photometric check see).
+(crops, depth at matches, the verifier, the match-mask test; :func:`nearest_pixels` and
+:func:`take_nearest` when several images are read at the same points) and :func:`luma`
+(the grey image LoFTR and the photometric check see).
 """
 
 from __future__ import annotations

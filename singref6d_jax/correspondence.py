@@ -57,8 +57,8 @@ class QueryPose(NamedTuple):
 
 def pose_from_matches(key, m: Matches, depth_q, depth_r, K_q, K_r, T_ref,
                       cfg: RansacConfig = RansacConfig(), *, mask_q=None, mask_r=None,
-                      gray_q=None, gray_r=None, verify: Optional[VerifyConfig] = None
-                      ) -> QueryPose:
+                      gray_q=None, gray_r=None, verify: Optional[VerifyConfig] = None,
+                      verify_thresholds: Optional[dict] = None) -> QueryPose:
     """Solve the query pose of one pair (``vmap`` for batches).
 
     Args:
@@ -69,6 +69,8 @@ def pose_from_matches(key, m: Matches, depth_q, depth_r, K_q, K_r, T_ref,
       gray_q, gray_r: optional gray images of the same sizes (the photometric check).
       verify: :class:`~singref6d_jax.verify.VerifyConfig` to check the hypotheses densely
         against both views' depth and masks (:mod:`singref6d_jax.verify`), or None.
+      verify_thresholds: optional acceptance thresholds of ``verify`` as float32 scalars
+        (:func:`singref6d_jax.verify.split_thresholds`): values, not part of the program.
     Returns:
       :class:`QueryPose`; where the solve is invalid ``T_q2r`` is identity and
       ``T_query = T_ref`` (a finite placeholder; check ``solve.valid`` / ``solve.status``).
@@ -82,7 +84,8 @@ def pose_from_matches(key, m: Matches, depth_q, depth_r, K_q, K_r, T_ref,
             raise ValueError("mask_q / mask_r: got None, expected the object masks for "
                              "dense verification")
         verifier = make_verifier(jax.random.fold_in(key, 1), View(depth_q, mask_q, K_q, gray_q),
-                                 View(depth_r, mask_r, K_r, gray_r), verify)
+                                 View(depth_r, mask_r, K_r, gray_r), verify,
+                                 thresholds=verify_thresholds)
     res = ransac(key, p_q, p_r, ok, jnp.where(ok, jnp.maximum(m.score, 1e-3), 0.0), cfg,
                  verify=verifier)
     n_m = jnp.sum(m.valid)

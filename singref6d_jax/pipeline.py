@@ -45,7 +45,7 @@ from singref6d_jax.matching.sift import SiftConfig, sift_match
 from singref6d_jax import precision as _precision
 from singref6d_jax import status as st
 from singref6d_jax.pose import RansacConfig
-from singref6d_jax.verify import VerifyConfig
+from singref6d_jax.verify import VerifyConfig, split_thresholds
 from singref6d_jax.roi import crop_view, luma, uncrop_points
 
 __all__ = ["PipelineConfig", "infer", "encode_reference", "validate_batch"]
@@ -269,12 +269,12 @@ def _gray(rgb):
     return luma(rgb) / 255.0
 
 
-def _solve(key, m: Matches, q, r, T_ref, cfg: PipelineConfig):
+def _solve(key, m: Matches, q, r, T_ref, thresholds, cfg: PipelineConfig):
     B = T_ref.shape[0]
     keys = jax.random.split(key, B)
     qp = jax.vmap(lambda k, mm, dq, dr, Kq, Kr, T, mq, mr, gq, gr: pose_from_matches(
         k, mm, dq, dr, Kq, Kr, T, cfg.ransac, mask_q=mq, mask_r=mr, gray_q=gq, gray_r=gr,
-        verify=cfg.verify))(
+        verify=cfg.verify, verify_thresholds=thresholds))(
         keys, m, q["depth"], r["depth"], q["K"], r["K"], T_ref, q["mask"], r["mask"],
         _gray(q["rgb"]), _gray(r["rgb"]))
     # the first failing stage, in pipeline order
@@ -313,13 +313,38 @@ def _broadcast_ref(r: dict, B: int) -> dict:
     return jax.tree_util.tree_map(bc, r)
 
 
+_ENCODING_RANSAC, _ENCODING_SIFT = RansacConfig(), SiftConfig()
+
+
+def _encoding(cfg: PipelineConfig) -> PipelineConfig:
+    """``cfg`` with the settings the encoding never reads (RANSAC, verification, SIFT) at
+    fixed values: pipelines that differ only in their pose stage or SIFT settings share one
+    compiled encoding program."""
+    return cfg.replace(ransac=_ENCODING_RANSAC, verify=None, sift=_ENCODING_SIFT)
+
+
 @partial(jax.jit, static_argnames=("cfg",))
 def _encode_jit(params, rgb, mask, K, depth, cfg):
     return _encode_side(params, rgb, mask, K, depth, cfg)
 
 
+def _encode(params, rgb, mask, K, depth, cfg):
+    """One side of the batch through the compiled encoding of ``_encoding(cfg)``."""
+    return _encode_jit(params, rgb, mask, K, depth, _encoding(cfg))
+
+
+def _pose_program(cfg: PipelineConfig):
+    """``(program config, thresholds)``: the verification's acceptance thresholds are passed
+    to the compiled pose stage as values (:func:`singref6d_jax.verify.split_thresholds`), so
+    pipelines that differ only in them share one program."""
+    if cfg.verify is None:
+        return cfg, None
+    v, thresholds = split_thresholds(cfg.verify)
+    return cfg.replace(verify=v), thresholds
+
+
 @partial(jax.jit, static_argnames=("cfg",))
-def _core_loftr(params, q_in, ref, T_ref, key, cfg):
+def _core_loftr(params, q_in, ref, T_ref, key, thresholds, cfg):
     """One jit: query full-frame depth -> crop -> LoFTR features -> matching against the
     encoded reference -> pose."""
     from singref6d_jax.models.loftr import loftr
@@ -327,12 +352,12 @@ def _core_loftr(params, q_in, ref, T_ref, key, cfg):
     q = _encode_side(params, *q_in, cfg)
     m = loftr.match_encoded(params["matcher"], cfg.loftr, q["features"], ref["features"],
                             q["mask"], ref["mask"])
-    return _solve(key, m, q, ref, T_ref, cfg)
+    return _solve(key, m, q, ref, T_ref, thresholds, cfg)
 
 
 @partial(jax.jit, static_argnames=("cfg",))
-def _pose_jit(key, m, q, r, T_ref, cfg):
-    return _solve(key, m, q, r, T_ref, cfg)
+def _pose_jit(key, m, q, r, T_ref, thresholds, cfg):
+    return _solve(key, m, q, r, T_ref, thresholds, cfg)
 
 
 def _key(k):
@@ -362,7 +387,7 @@ def encode_reference(params: Optional[Mapping], ref_batch: Mapping,
     b = validate_batch({**ref_batch, "T_ref": np.tile(np.eye(4, dtype=np.float32),
                                                       (len(ref_batch["ref_rgb"]), 1, 1))},
                        config, with_query=False, with_ref=True)
-    return _encode_jit(params, b["ref_rgb"], b["ref_mask"], b["K_ref"], b.get("ref_depth"),
+    return _encode(params, b["ref_rgb"], b["ref_mask"], b["K_ref"], b.get("ref_depth"),
                        config)
 
 
@@ -418,14 +443,16 @@ def infer(params: Optional[Mapping], batch: Mapping, config: PipelineConfig = No
     if config.matcher == "loftr":
         # the reference is always encoded by the same compiled program, so a cached
         # reference gives bit-identical results to an uncached one of the same batch
-        ref = ref_cache if ref_cache is not None else _encode_jit(
+        ref = ref_cache if ref_cache is not None else _encode(
             params, b["ref_rgb"], b["ref_mask"], b["K_ref"], b.get("ref_depth"), config)
         # a batch-1 cache is broadcast here, outside the jit: the program is the one of an
         # uncached batch, and a cached reference gives the same bits as an uncached one
-        return _core_loftr(params, q_in, _broadcast_ref(ref, B), b["T_ref"], key, config)
+        program, thresholds = _pose_program(config)
+        return _core_loftr(params, q_in, _broadcast_ref(ref, B), b["T_ref"], key, thresholds,
+                           program)
     # SIFT: jitted encode -> host OpenCV matching on the crops -> jitted pose
-    q = _encode_jit(params, *q_in, config)
-    r = ref_cache if ref_cache is not None else _encode_jit(
+    q = _encode(params, *q_in, config)
+    r = ref_cache if ref_cache is not None else _encode(
         params, b["ref_rgb"], b["ref_mask"], b["K_ref"], b.get("ref_depth"), config)
     r = _broadcast_ref(r, B)
     q_rgb = np.asarray(jnp.clip(jnp.round(q["rgb"]), 0, 255)).astype(np.uint8)
@@ -433,4 +460,5 @@ def infer(params: Optional[Mapping], batch: Mapping, config: PipelineConfig = No
     q_mask, r_mask = np.asarray(q["mask"]), np.asarray(r["mask"])
     ms = [sift_match(q_rgb[i], r_rgb[i], q_mask[i], r_mask[i], config.sift) for i in range(B)]
     m = Matches(*[jnp.stack([getattr(x, f) for x in ms]) for f in Matches._fields])
-    return _pose_jit(key, m, q, r, b["T_ref"], config)
+    program, thresholds = _pose_program(config)
+    return _pose_jit(key, m, q, r, b["T_ref"], thresholds, program)

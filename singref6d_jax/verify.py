@@ -54,6 +54,7 @@ rest of the pose stage. Used through :func:`make_verifier` by
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import NamedTuple, Optional
@@ -67,7 +68,8 @@ from singref6d_jax.pose import Verifier, weighted_procrustes
 from singref6d_jax.roi import nearest_pixels, sample_nearest, take_nearest
 
 __all__ = ["VerifyConfig", "View", "object_points", "consistency", "rotation_grid",
-           "perturbation_rotations", "geometric_hypotheses", "icp", "make_verifier"]
+           "perturbation_rotations", "geometric_hypotheses", "icp", "make_verifier",
+           "THRESHOLDS", "split_thresholds"]
 
 
 @dataclass(frozen=True)
@@ -255,6 +257,24 @@ class VerifyConfig:
             raise ValueError("perturb_angles: got (), expected at least one angle with "
                              f"perturb_top={self.perturb_top} (perturb_top=0 turns the local "
                              "search off)")
+
+
+# the acceptance thresholds: compared with scores only, so a compiled pose stage can take
+# them as values (``split_thresholds``) and serve every setting of them
+THRESHOLDS = ("min_score", "strong_score", "visible_score", "min_visible", "climb_score",
+              "climb_visible")
+
+
+def split_thresholds(cfg: VerifyConfig) -> tuple:
+    """``(program, thresholds)``: ``cfg`` with its acceptance thresholds (:data:`THRESHOLDS`)
+    at fixed values -- the part that shapes a compiled program -- and those thresholds as
+    float32 scalars, to pass to it as arguments (``make_verifier(..., thresholds=...)``).
+    Configurations that differ only in thresholds then share one compiled program, with
+    the same results as their own (the scores are compared with the same float32 values).
+    ``visible_score=None`` (the visible-point test off) changes the program and stays in it."""
+    names = [n for n in THRESHOLDS if getattr(cfg, n) is not None]
+    program = dataclasses.replace(cfg, **{n: 0.5 for n in names})
+    return program, {n: np.float32(getattr(cfg, n)) for n in names}
 
 
 class View(NamedTuple):
@@ -518,8 +538,22 @@ def _enough(q: _Side, r: _Side) -> jax.Array:
     return (jnp.sum(q.ok) >= 8) & (jnp.sum(r.ok) >= 8)
 
 
-def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig) -> Verifier:
-    """A :class:`~singref6d_jax.pose.Verifier` of query->reference poses for one pair."""
+def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig,
+                  thresholds: Optional[dict] = None) -> Verifier:
+    """A :class:`~singref6d_jax.pose.Verifier` of query->reference poses for one pair.
+
+    ``thresholds``: the acceptance thresholds as (possibly traced) float32 scalars, keyed by
+    name (the second value of :func:`split_thresholds`), instead of ``cfg``'s."""
+    th = {n: getattr(cfg, n) for n in THRESHOLDS}
+    if thresholds is not None:
+        unknown = set(thresholds) - set(THRESHOLDS)
+        if unknown:
+            raise ValueError(f"thresholds: got {sorted(unknown)}, expected names among "
+                             f"{THRESHOLDS}")
+        if (cfg.visible_score is None) != ("visible_score" not in thresholds):
+            raise ValueError("thresholds: 'visible_score' must be given exactly when "
+                             "cfg.visible_score is not None (split_thresholds(cfg) does this)")
+        th.update(thresholds)
     kq, kr = jax.random.split(key)
     q, r = _side(kq, view_q, cfg), _side(kr, view_r, cfg)
     size = jnp.maximum(_size(q.pts, q.ok), _size(r.pts, r.ok))
@@ -529,10 +563,11 @@ def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig) -> Verifie
     def score(T, inlier_fraction):
         c, vis, vmin = _score(T, q, r, tol, cfg)
         c = jnp.where(enough, jnp.clip(c, 0.0, 1.0), 0.0)
-        accept = c >= cfg.min_score
-        strong = c >= cfg.strong_score
+        accept = c >= th["min_score"]
+        strong = c >= th["strong_score"]
         if cfg.visible_score is not None:
-            strong = strong | (enough & (vis >= cfg.visible_score) & (vmin >= cfg.min_visible))
+            strong = strong | (enough & (vis >= th["visible_score"])
+                               & (vmin >= th["min_visible"]))
         return c + cfg.match_weight * inlier_fraction, c, accept, strong & accept
 
     def refine(T):
@@ -569,7 +604,7 @@ def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig) -> Verifie
 
         def check(T):
             c, vis, _ = _score(T, qf, rf, tol, cfg)
-            return enough_f & (c >= cfg.climb_score) & (vis >= cfg.climb_visible)
+            return enough_f & (c >= th["climb_score"]) & (vis >= th["climb_visible"])
 
     return Verifier(score=score, refine=refine, hypotheses=hyp,
                     perturb=perturb if cfg.perturb_top else None,

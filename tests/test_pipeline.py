@@ -217,6 +217,30 @@ def test_query_and_reference_of_different_sizes_compile_once(pairs, learned):
     assert np.all(np.isfinite(np.asarray(out["T_query"])))
 
 
+def test_threshold_and_pose_stage_changes_reuse_compiled_programs(pairs):
+    """Pipelines that differ only in the verification's acceptance thresholds run one
+    compiled pose program (the thresholds are passed as values), and the thresholds take
+    effect; pipelines that differ only in their pose stage share the encoding programs."""
+    from singref6d_jax.pose import RansacConfig
+    from singref6d_jax.status import status_names
+
+    cfg = PipelineConfig(depth="oracle", matcher="sift", crop_size=128)
+    b = _batch(pairs)
+    base = infer(None, b, cfg)            # compiled by test_oracle_sift_recovers_pose first
+    n_pose, n_enc = pl._pose_jit._cache_size(), pl._encode_jit._cache_size()
+    strict = infer(None, b, cfg.replace(verify=dataclasses.replace(cfg.verify, min_score=0.99)))
+    assert pl._pose_jit._cache_size() == n_pose and pl._encode_jit._cache_size() == n_enc
+    assert np.asarray(base["valid"]).all() and not np.asarray(strict["valid"]).any()
+    assert status_names(strict["status"]) == ["rejected_by_verification"] * 2
+    refs = {k: b[k] for k in ("ref_rgb", "ref_mask", "K_ref", "ref_depth")}
+    other = cfg.replace(verify=None, ransac=RansacConfig(num_hypotheses=64),
+                        sift=dataclasses.replace(cfg.sift, ratio=0.7))
+    e1, e2 = encode_reference(None, refs, cfg), encode_reference(None, refs, other)
+    assert pl._encode_jit._cache_size() == n_enc
+    for k in e1:
+        np.testing.assert_array_equal(np.asarray(e1[k]), np.asarray(e2[k]), err_msg=k)
+
+
 def _non_rigid(T):
     """The issue's non-rigid poses: rotation scaled x2, a reflection, a bottom row of ones."""
     scaled, refl, row = T.copy(), T.copy(), T.copy()

@@ -1,4 +1,5 @@
 """Dense verification of pose hypotheses (singref6d_jax.verify) and the verified RANSAC."""
+import dataclasses
 from functools import partial
 
 import jax
@@ -12,7 +13,7 @@ from singref6d_jax.data.synthetic import make_pair
 from singref6d_jax.geometry import rotation_error, transform_points
 from singref6d_jax.roi import luma
 from singref6d_jax.verify import (VerifyConfig, View, consistency, make_verifier, object_points,
-                                  perturbation_rotations, rotation_grid)
+                                  perturbation_rotations, rotation_grid, split_thresholds)
 
 HW = (120, 160)
 
@@ -34,11 +35,18 @@ def _views(p):
 
 
 # Each check builds its verifier inside one compiled program (as the pipeline does): run
-# eagerly, op by op, the same work takes over twice as long.
+# eagerly, op by op, the same work takes over twice as long. The acceptance thresholds are
+# passed as values (as the pipeline passes them): configurations that differ only in them
+# share a program.
 @partial(jax.jit, static_argnames=("cfg",))
+def _scores_jit(key, vq, vr, Ts, th, cfg):
+    return make_verifier(key, vq, vr, cfg, th).score(Ts, jnp.zeros(Ts.shape[0]))
+
+
 def _scores(key, vq, vr, Ts, cfg):
     """``make_verifier(key, vq, vr, cfg).score(Ts, 0)``: (rank, confidence, accepted, strong)."""
-    return make_verifier(key, vq, vr, cfg).score(Ts, jnp.zeros(Ts.shape[0]))
+    program, th = split_thresholds(cfg)
+    return _scores_jit(key, vq, vr, Ts, th, program)
 
 
 @partial(jax.jit, static_argnames=("cfg",))
@@ -49,8 +57,14 @@ def _hypotheses(key, vq, vr, cfg):
 
 
 @partial(jax.jit, static_argnames=("rcfg", "vcfg"))
+def _verified_ransac_jit(key_v, key, src, dst, valid, vq, vr, th, rcfg, vcfg):
+    return pose.ransac(key, src, dst, valid, cfg=rcfg,
+                       verify=make_verifier(key_v, vq, vr, vcfg, th))
+
+
 def _verified_ransac(key_v, key, src, dst, valid, vq, vr, rcfg, vcfg):
-    return pose.ransac(key, src, dst, valid, cfg=rcfg, verify=make_verifier(key_v, vq, vr, vcfg))
+    program, th = split_thresholds(vcfg)
+    return _verified_ransac_jit(key_v, key, src, dst, valid, vq, vr, th, rcfg, program)
 
 
 def _padded(src, dst, n=64):
@@ -222,11 +236,11 @@ def test_verified_ransac_one_trace_and_never_nan(pair):
     src, dst, valid = _padded(*_correspondences(pair, 20, 10))
     a = _verified_ransac(jax.random.PRNGKey(0), jax.random.PRNGKey(0), src, dst, valid, vq, vr,
                          cfg, VerifyConfig())
-    n = _verified_ransac._cache_size()
+    n = _verified_ransac_jit._cache_size()
     nan_q = View(jnp.full_like(vq.depth, jnp.nan), vq.mask, vq.K, vq.gray)
     b = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(1), src * np.nan, dst, valid,
                          nan_q, vr, cfg, VerifyConfig())
-    assert _verified_ransac._cache_size() == n
+    assert _verified_ransac_jit._cache_size() == n
     for r in (a, b):
         assert np.all(np.isfinite(np.asarray(r.T))) and np.isfinite(float(r.confidence))
     assert bool(a.valid) and not bool(b.valid)
@@ -334,14 +348,19 @@ def test_climbed_poses_are_accepted_by_a_fresh_sample(pair):
     Ts = jnp.asarray(_wrong_hypotheses(pair))
 
     @partial(jax.jit, static_argnames=("cfg",))
+    def checks_jit(vq, vr, Ts, th, cfg):
+        return make_verifier(jax.random.PRNGKey(0), vq, vr, cfg, th).climb_check(Ts)
+
     def checks(vq, vr, Ts, cfg):
-        return make_verifier(jax.random.PRNGKey(0), vq, vr, cfg).climb_check(Ts)
+        program, th = split_thresholds(cfg)
+        return checks_jit(vq, vr, Ts, th, program)
 
     cfg = VerifyConfig(geometric=0, perturb_top=0)
     assert cfg.check_points > cfg.num_points
     assert np.asarray(checks(vq, vr, Ts, cfg)).tolist() == [True, False, False]
     strict = VerifyConfig(geometric=0, perturb_top=0, climb_score=1.0)
     assert not np.asarray(checks(vq, vr, Ts, strict)).any()
+    assert checks_jit._cache_size() == 1                # a threshold is a value, not a program
     assert make_verifier(jax.random.PRNGKey(0), vq, vr, VerifyConfig(climb_rounds=0)
                          ).climb_check is None
 
@@ -417,3 +436,32 @@ def test_visible_point_test_accepts_a_right_pose_at_a_large_gap():
     _, _, _, s_off = _scores(key, vq, vr, Ts, VerifyConfig(visible_score=None))
     _, _, _, s_floor = _scores(key, vq, vr, Ts, VerifyConfig(min_visible=0.5))
     assert not np.asarray(s_off).any() and not np.asarray(s_floor).any()
+
+
+def test_thresholds_as_values_give_the_results_of_thresholds_in_the_program(pair):
+    """``split_thresholds``: the acceptance thresholds at fixed values in the program and as
+    float32 arguments give bit-identical scores and decisions to a program with them as
+    constants; one program serves every setting; bad threshold dicts are errors."""
+    vq, vr = _views(pair)
+    Ts = jnp.asarray(_wrong_hypotheses(pair))
+    key = jax.random.PRNGKey(0)
+    cfg = VerifyConfig(geometric=0, perturb_top=0, climb_rounds=0, min_score=0.2,
+                       strong_score=0.3, min_visible=0.4)
+    program, th = split_thresholds(cfg)
+    assert set(th) == {"min_score", "strong_score", "visible_score", "min_visible",
+                       "climb_score", "climb_visible"}
+    assert all(v.dtype == np.float32 for v in th.values()) and th["min_score"] == np.float32(0.2)
+    constants = jax.jit(lambda vq, vr, Ts: make_verifier(key, vq, vr, cfg).score(
+        Ts, jnp.zeros(Ts.shape[0])))(vq, vr, Ts)
+    values = _scores(key, vq, vr, Ts, cfg)
+    for a, b in zip(constants, values):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    n = _scores_jit._cache_size()
+    strict = _scores(key, vq, vr, Ts, dataclasses.replace(cfg, min_score=1.0))
+    assert _scores_jit._cache_size() == n and not np.asarray(strict[2]).any()
+    off, th_off = split_thresholds(dataclasses.replace(cfg, visible_score=None))
+    assert off.visible_score is None and "visible_score" not in th_off
+    with pytest.raises(ValueError, match=r"thresholds: got \['min_scor'\]"):
+        make_verifier(key, vq, vr, program, {**th, "min_scor": np.float32(0.1)})
+    with pytest.raises(ValueError, match="'visible_score' must be given exactly when"):
+        make_verifier(key, vq, vr, off, th)

@@ -387,8 +387,7 @@ def encode_reference(params: Optional[Mapping], ref_batch: Mapping,
     b = validate_batch({**ref_batch, "T_ref": np.tile(np.eye(4, dtype=np.float32),
                                                       (len(ref_batch["ref_rgb"]), 1, 1))},
                        config, with_query=False, with_ref=True)
-    return _encode(params, b["ref_rgb"], b["ref_mask"], b["K_ref"], b.get("ref_depth"),
-                       config)
+    return _encode(params, b["ref_rgb"], b["ref_mask"], b["K_ref"], b.get("ref_depth"), config)
 
 
 def infer(params: Optional[Mapping], batch: Mapping, config: PipelineConfig = None,
@@ -440,6 +439,7 @@ def infer(params: Optional[Mapping], batch: Mapping, config: PipelineConfig = No
     key = _key(b["key"])
     B = b["query_rgb"].shape[0]
     q_in = (b["query_rgb"], b["query_mask"], b["K_query"], b.get("query_depth"))
+    program, thresholds = _pose_program(config)
     if config.matcher == "loftr":
         # the reference is always encoded by the same compiled program, so a cached
         # reference gives bit-identical results to an uncached one of the same batch
@@ -447,7 +447,6 @@ def infer(params: Optional[Mapping], batch: Mapping, config: PipelineConfig = No
             params, b["ref_rgb"], b["ref_mask"], b["K_ref"], b.get("ref_depth"), config)
         # a batch-1 cache is broadcast here, outside the jit: the program is the one of an
         # uncached batch, and a cached reference gives the same bits as an uncached one
-        program, thresholds = _pose_program(config)
         return _core_loftr(params, q_in, _broadcast_ref(ref, B), b["T_ref"], key, thresholds,
                            program)
     # SIFT: jitted encode -> host OpenCV matching on the crops -> jitted pose
@@ -460,5 +459,4 @@ def infer(params: Optional[Mapping], batch: Mapping, config: PipelineConfig = No
     q_mask, r_mask = np.asarray(q["mask"]), np.asarray(r["mask"])
     ms = [sift_match(q_rgb[i], r_rgb[i], q_mask[i], r_mask[i], config.sift) for i in range(B)]
     m = Matches(*[jnp.stack([getattr(x, f) for x in ms]) for f in Matches._fields])
-    program, thresholds = _pose_program(config)
     return _pose_jit(key, m, q, r, b["T_ref"], thresholds, program)

@@ -15,12 +15,15 @@ Steps for each (query, reference) pair of a batch, in the paper's order (§3, Fi
    ``verify=None`` for match-only RANSAC); ``T_query = inv(T_q2r) @ T_ref``. Every pair
    gets a ``status`` (:mod:`singref6d_jax.status`) and a ``confidence``.
 
-With ``matcher="loftr"`` the path runs as two compiled programs with no host round-trip
-between them (arrays stay on the device): the reference encoding (depth -> crop -> LoFTR
-features; :func:`encode_reference`) and the query program (depth -> crop -> features ->
-matching -> RANSAC -> pose), batched over pairs. Keeping the reference encoding a program of
-its own is what makes a cached reference give bit-identical results. SIFT runs on the host
-(OpenCV) between the jitted depth / crop stage and a jitted pose stage.
+The batch runs as separately compiled stages with no host round-trip between them (arrays
+stay on the device): the encoding of each side (full-frame depth -> crop -> LoFTR features;
+one program per frame shape, the same for query and reference, :func:`encode_reference`),
+the LoFTR matching of the encoded crops, and the pose stage (back-projection -> RANSAC ->
+pose), each batched over pairs. The query and a reference of the same frame size run one
+compiled encoding; the pose stage depends only on the crop size, the RANSAC and verification
+settings (its acceptance thresholds are values) and the number of match slots, so it is
+shared by pipelines that differ elsewhere; and a cached reference gives bit-identical results
+to an uncached one. SIFT runs on the host (OpenCV) between the encoding and the pose stage.
 
 A reference can be encoded once (:func:`encode_reference`) and reused for many queries:
 its crop, crop depth and (for LoFTR) backbone features are cached, so it is
@@ -334,30 +337,33 @@ def _encode(params, rgb, mask, K, depth, cfg):
 
 
 def _pose_program(cfg: PipelineConfig):
-    """``(program config, thresholds)``: the verification's acceptance thresholds are passed
-    to the compiled pose stage as values (:func:`singref6d_jax.verify.split_thresholds`), so
-    pipelines that differ only in them share one program."""
-    if cfg.verify is None:
-        return cfg, None
-    v, thresholds = split_thresholds(cfg.verify)
-    return cfg.replace(verify=v), thresholds
+    """``(program config, thresholds)`` of the pose stage: ``cfg`` reduced to what the pose
+    stage reads (crop size, RANSAC, verification), the rest at fixed values, with the
+    verification's acceptance thresholds passed as values
+    (:func:`singref6d_jax.verify.split_thresholds`): pipelines that differ only in their
+    depth, matcher or thresholds share one compiled pose program."""
+    v, thresholds = (None, None) if cfg.verify is None else split_thresholds(cfg.verify)
+    program = PipelineConfig(depth="oracle", matcher="sift", crop_size=cfg.crop_size,
+                             ransac=cfg.ransac, verify=v, sift=_ENCODING_SIFT)
+    return program, thresholds
 
 
 @partial(jax.jit, static_argnames=("cfg",))
-def _core_loftr(params, q_in, ref, T_ref, key, thresholds, cfg):
-    """One jit: query full-frame depth -> crop -> LoFTR features -> matching against the
-    encoded reference -> pose."""
+def _match_jit(params, q_features, r_features, q_mask, r_mask, cfg):
+    """LoFTR matching of two encoded crop batches (``cfg``: the ``LoFTRConfig``)."""
     from singref6d_jax.models.loftr import loftr
 
-    q = _encode_side(params, *q_in, cfg)
-    m = loftr.match_encoded(params["matcher"], cfg.loftr, q["features"], ref["features"],
-                            q["mask"], ref["mask"])
-    return _solve(key, m, q, ref, T_ref, thresholds, cfg)
+    return loftr.match_encoded(params, cfg, q_features, r_features, q_mask, r_mask)
 
 
 @partial(jax.jit, static_argnames=("cfg",))
 def _pose_jit(key, m, q, r, T_ref, thresholds, cfg):
     return _solve(key, m, q, r, T_ref, thresholds, cfg)
+
+
+def _pose_inputs(enc: dict) -> dict:
+    """An encoding without its LoFTR features (the pose stage does not read them)."""
+    return {k: v for k, v in enc.items() if k != "features"}
 
 
 def _key(k):
@@ -440,23 +446,23 @@ def infer(params: Optional[Mapping], batch: Mapping, config: PipelineConfig = No
     B = b["query_rgb"].shape[0]
     q_in = (b["query_rgb"], b["query_mask"], b["K_query"], b.get("query_depth"))
     program, thresholds = _pose_program(config)
-    if config.matcher == "loftr":
-        # the reference is always encoded by the same compiled program, so a cached
-        # reference gives bit-identical results to an uncached one of the same batch
-        ref = ref_cache if ref_cache is not None else _encode(
-            params, b["ref_rgb"], b["ref_mask"], b["K_ref"], b.get("ref_depth"), config)
-        # a batch-1 cache is broadcast here, outside the jit: the program is the one of an
-        # uncached batch, and a cached reference gives the same bits as an uncached one
-        return _core_loftr(params, q_in, _broadcast_ref(ref, B), b["T_ref"], key, thresholds,
-                           program)
-    # SIFT: jitted encode -> host OpenCV matching on the crops -> jitted pose
+    # the reference is always encoded by the same compiled program as the query, so a cached
+    # reference gives bit-identical results to an uncached one
     q = _encode(params, *q_in, config)
     r = ref_cache if ref_cache is not None else _encode(
         params, b["ref_rgb"], b["ref_mask"], b["K_ref"], b.get("ref_depth"), config)
+    # a batch-1 cache is broadcast here, outside the jit: the programs are those of an
+    # uncached batch, and a cached reference gives the same bits as an uncached one
     r = _broadcast_ref(r, B)
-    q_rgb = np.asarray(jnp.clip(jnp.round(q["rgb"]), 0, 255)).astype(np.uint8)
-    r_rgb = np.asarray(jnp.clip(jnp.round(r["rgb"]), 0, 255)).astype(np.uint8)
-    q_mask, r_mask = np.asarray(q["mask"]), np.asarray(r["mask"])
-    ms = [sift_match(q_rgb[i], r_rgb[i], q_mask[i], r_mask[i], config.sift) for i in range(B)]
-    m = Matches(*[jnp.stack([getattr(x, f) for x in ms]) for f in Matches._fields])
-    return _pose_jit(key, m, q, r, b["T_ref"], thresholds, program)
+    if config.matcher == "loftr":
+        m = _match_jit(params["matcher"], q["features"], r["features"], q["mask"], r["mask"],
+                       config.loftr)
+    else:
+        # SIFT: host OpenCV matching on the crops
+        q_rgb = np.asarray(jnp.clip(jnp.round(q["rgb"]), 0, 255)).astype(np.uint8)
+        r_rgb = np.asarray(jnp.clip(jnp.round(r["rgb"]), 0, 255)).astype(np.uint8)
+        q_mask, r_mask = np.asarray(q["mask"]), np.asarray(r["mask"])
+        ms = [sift_match(q_rgb[i], r_rgb[i], q_mask[i], r_mask[i], config.sift)
+              for i in range(B)]
+        m = Matches(*[jnp.stack([getattr(x, f) for x in ms]) for f in Matches._fields])
+    return _pose_jit(key, m, _pose_inputs(q), _pose_inputs(r), b["T_ref"], thresholds, program)

@@ -52,13 +52,22 @@ def test_oracle_sift_recovers_pose(pairs):
         assert pairs[b].query.mask[k0[:, 1], k0[:, 0]].mean() > 0.95
 
 
-def test_learned_loftr_one_jit_shapes_and_never_nan(pairs, learned):
+def _program_counts():
+    """Compiled programs of the pipeline's stages: encoding, LoFTR matching, pose."""
+    return np.array([pl._encode_jit._cache_size(), pl._match_jit._cache_size(),
+                     pl._pose_jit._cache_size()])
+
+
+def test_learned_loftr_compiles_once_per_shape_and_never_nan(pairs, learned):
     params, cfg = learned
     b = _batch(pairs, depth=False)
-    n0 = pl._core_loftr._cache_size()
+    n0 = _program_counts()
     out = infer(params, b, cfg)
+    n1 = _program_counts()
     out2 = infer(params, {**b, "key": jax.random.PRNGKey(0)}, cfg)
-    assert pl._core_loftr._cache_size() == n0 + 1         # one trace per shape
+    # at most one program per stage (none where an earlier test compiled it): the query and
+    # the reference, of one frame size, run one encoding program; a second call none
+    assert np.all(n1 - n0 <= 1) and np.array_equal(_program_counts(), n1)
     assert out["depth_query"].shape == (2, 64, 64) and out["matches"].kpts0.shape == (2, 64, 2)
     assert np.all(np.isfinite(np.asarray(out["T_query"])))
     dq = np.asarray(out["depth_query"])            # 0 only where the crop leaves the image
@@ -92,9 +101,9 @@ def test_reference_cache_equals_uncached(pairs, learned):
     one = jax.tree_util.tree_map(lambda a: a[:1], two)
     same = _batch([pairs[0], pairs[0]], depth=False)
     qs = {k: v for k, v in same.items() if not k.startswith("ref_") and k != "K_ref"}
-    n_core = pl._core_loftr._cache_size()
+    n = _program_counts()
     served = infer(params, qs, cfg, ref_cache=one)
-    assert pl._core_loftr._cache_size() == n_core
+    assert np.array_equal(_program_counts(), n)
     for k in ("depth_ref", "T_query", "valid", "confidence"):
         for i in range(2):
             np.testing.assert_array_equal(np.asarray(served[k][i]), np.asarray(full[k][0]),
@@ -198,21 +207,22 @@ def test_training_and_inference_share_the_depth_preprocessing(pairs, learned):
 
 
 def test_query_and_reference_of_different_sizes_compile_once(pairs, learned):
-    """Query and reference frames may differ in size. The reference is encoded by its own
-    program (once per reference shape) into crop-sized features, so the query program is
-    the one of its frame size whatever the reference's: a new reference size compiles one
-    reference encoding and nothing else."""
+    """Query and reference frames may differ in size. Each side is encoded by the program of
+    its frame shape into crop-sized features, so matching and pose are the programs of the
+    crop size whatever the frames': a new reference size compiles one reference encoding and
+    nothing else."""
     params, cfg = learned
     b = _batch(pairs, depth=False)                      # 96 x 128 query and reference
     infer(params, b, cfg)                               # (compiled by the tests above)
     r = [make_pair("box", angle_deg=20, hw=(80, 112), distance=0.25, seed=s) for s in (3, 4)]
     rb = _batch(r, depth=False)
     b.update({k: rb[k] for k in ("ref_rgb", "ref_mask", "K_ref", "T_ref")})
-    n0, e0 = pl._core_loftr._cache_size(), pl._encode_jit._cache_size()
+    n = _program_counts()
     out = infer(params, b, cfg)
     infer(params, {**b, "key": jax.random.PRNGKey(3)}, cfg)
-    assert pl._core_loftr._cache_size() == n0           # the 96x128 query program
-    assert pl._encode_jit._cache_size() == e0 + 1       # the 80x112 reference encoding
+    # the 80x112 reference encoding; the crop-sized matching and pose programs are the 96x128
+    # batch's
+    assert np.array_equal(_program_counts() - n, [1, 0, 0])
     assert out["depth_ref"].shape == (2, cfg.crop_size, cfg.crop_size)
     assert np.all(np.isfinite(np.asarray(out["T_query"])))
 

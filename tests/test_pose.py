@@ -15,6 +15,9 @@ _problem = functools.partial(rigid_problem, outlier_frac=0.6)   # 60 % outliers 
 # jitted, as RANSAC and ICP call it (one small program per point count; run eagerly, op by
 # op, each new count compiles every primitive again)
 _procrustes = jax.jit(pose.weighted_procrustes)
+# the RANSAC problems of the default configuration have N points, so that they share one
+# compiled program (each point count compiles its own, seconds each)
+N = 300
 
 
 @settings(max_examples=25, deadline=None)
@@ -66,7 +69,7 @@ def test_procrustes_reflection_safe_and_zero_weight():
 
 @pytest.mark.parametrize("prefilter", [None, "spectral"])
 def test_ransac_60pct_outliers(prefilter):
-    src, dst, R, t, inl = _problem(1, outlier_frac=0.6)
+    src, dst, R, t, inl = _problem(1, n=N, outlier_frac=0.6)
     cfg = pose.RansacConfig(prefilter=prefilter)
     res = pose.solve_pose(jax.random.PRNGKey(0), src, dst, cfg=cfg)
     assert bool(res.valid)
@@ -78,31 +81,32 @@ def test_ransac_60pct_outliers(prefilter):
 
 
 def test_ransac_padding_and_determinism():
-    src, dst, R, t, _ = _problem(2, n=300, outlier_frac=0.5)
-    pad = np.full((200, 3), 7.0, np.float32)
-    valid = np.r_[np.ones(300, bool), np.zeros(200, bool)]
+    n = 2 * N // 3                                       # + N / 3 padding slots: N in all
+    src, dst, R, t, _ = _problem(2, n=n, outlier_frac=0.5)
+    pad = np.full((N - n, 3), 7.0, np.float32)
+    valid = np.r_[np.ones(n, bool), np.zeros(N - n, bool)]
     k = jax.random.PRNGKey(3)
     a = pose.solve_pose(k, np.r_[src, pad], np.r_[dst, -pad], valid)
     b = pose.solve_pose(k, np.r_[src, pad], np.r_[dst, -pad], valid)
     np.testing.assert_array_equal(np.asarray(a.T), np.asarray(b.T))
-    assert not np.asarray(a.inliers)[300:].any()
+    assert not np.asarray(a.inliers)[n:].any()
     assert np.rad2deg(float(rotation_error(a.T[:3, :3], R.astype(np.float32)))) < 1.5
     # NaN entries that are marked valid are ignored rather than poisoning the result
     src2 = np.r_[src, pad].copy()
-    src2[300:] = np.nan
-    c = pose.solve_pose(k, src2, np.r_[dst, -pad], np.ones(500, bool))
+    src2[n:] = np.nan
+    c = pose.solve_pose(k, src2, np.r_[dst, -pad], np.ones(N, bool))
     assert bool(c.valid) and np.all(np.isfinite(np.asarray(c.T)))
 
 
 def test_ransac_invalid_cases_never_nan():
     k = jax.random.PRNGKey(0)
-    src = np.random.default_rng(0).normal(size=(50, 3)).astype(np.float32)
+    src = np.random.default_rng(0).normal(size=(N, 3)).astype(np.float32)
+    line = np.outer(np.arange(N), [1, 2, 3]).astype(np.float32) * 0.01
     cases = {
-        "two valid": (src, src + 1, np.r_[np.ones(2, bool), np.zeros(48, bool)]),
-        "none valid": (src, src + 1, np.zeros(50, bool)),
-        "collinear": (np.outer(np.arange(50), [1, 2, 3]).astype(np.float32) * 0.01,
-                      np.outer(np.arange(50), [1, 2, 3]).astype(np.float32) * 0.01 + 1, np.ones(50, bool)),
-        "coincident": (np.zeros((50, 3), np.float32), np.ones((50, 3), np.float32), np.ones(50, bool)),
+        "two valid": (src, src + 1, np.r_[np.ones(2, bool), np.zeros(N - 2, bool)]),
+        "none valid": (src, src + 1, np.zeros(N, bool)),
+        "collinear": (line, line + 1, np.ones(N, bool)),
+        "coincident": (np.zeros((N, 3), np.float32), np.ones((N, 3), np.float32), np.ones(N, bool)),
     }
     for name, (s, d, v) in cases.items():
         r = pose.solve_pose(k, s, d, v)
@@ -170,7 +174,7 @@ def test_mirrored_cloud_has_no_rigid_answer_and_is_rejected():
     """dst = src mirrored: no rigid motion explains it; only a slab of points near the
     mirror plane fits any pose, too small a fraction to be a consensus."""
     rng = np.random.default_rng(3)
-    src = (rng.uniform(-0.1, 0.1, (200, 3)) + [0, 0, 0.6]).astype(np.float32)
+    src = (rng.uniform(-0.1, 0.1, (N, 3)) + [0, 0, 0.6]).astype(np.float32)
     dst = src * np.array([-1, 1, 1], np.float32)
     res = pose.solve_pose(jax.random.PRNGKey(0), src, dst)
     assert not bool(res.valid)
@@ -183,25 +187,25 @@ def test_mirrored_cloud_has_no_rigid_answer_and_is_rejected():
 
 
 def test_status_codes_of_each_failure():
-    src, dst, R, t, inl = _problem(0, n=300, outlier_frac=0.3)
+    src, dst, R, t, inl = _problem(0, n=N, outlier_frac=0.3)
     key = jax.random.PRNGKey(1)
     ok = pose.solve_pose(key, src, dst)
     assert bool(ok.valid) and int(ok.status) == status_codes.OK
     assert 0.6 < float(ok.confidence) <= 1.0          # the inlier fraction (70 % inliers)
-    two = np.zeros(300, bool)
+    two = np.zeros(N, bool)
     two[:2] = True
     r = pose.solve_pose(key, src, dst, valid=two)
     assert int(r.status) == status_codes.TOO_FEW_MATCHES and not bool(r.valid)
     rng = np.random.default_rng(0)
-    noise = rng.uniform(-0.1, 0.1, (300, 3)).astype(np.float32)
+    noise = rng.uniform(-0.1, 0.1, (N, 3)).astype(np.float32)
     r = pose.solve_pose(key, src, noise)
     assert int(r.status) == status_codes.NO_CONSENSUS and not bool(r.valid)
     # all inliers on a line (plus outliers): rotation about the line is unobservable
-    line = np.zeros((300, 3), np.float32)
-    line[:, 0] = np.linspace(-0.1, 0.1, 300)
+    line = np.zeros((N, 3), np.float32)
+    line[:, 0] = np.linspace(-0.1, 0.1, N)
     line[:, 2] = 0.6
     dst_l = line @ R.T.astype(np.float32) + t.astype(np.float32)
-    mixed = np.where((np.arange(300) < 200)[:, None], dst_l, noise)
+    mixed = np.where((np.arange(N) < 2 * N // 3)[:, None], dst_l, noise)
     r = pose.solve_pose(key, line + rng.normal(0, 1e-3, line.shape).astype(np.float32),
                         mixed.astype(np.float32))
     assert int(r.status) in (status_codes.DEGENERATE_INLIERS, status_codes.NO_CONSENSUS)

@@ -1,38 +1,52 @@
+import contextlib
+import io
 import json
 import re
-import subprocess
-import sys
+import runpy
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from singref6d_jax import demo as demo_mod
+from singref6d_jax import viz
 from singref6d_jax.status import NO_CONSENSUS, STATUS_NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_demo_recovers_default_pose(tmp_path):
-    out = tmp_path / "demo"
-    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "demo.py"), "--out", str(out)],
-                       capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr
-    res = json.loads((out / "result.json").read_text())
-    for k in ("rotation_error_deg", "translation_error_m", "num_matches", "num_inliers",
-              "seconds", "status", "confidence"):
-        assert k in res
-    assert res["valid"] is True and res["status"] == "ok"
-    assert 0.0 < res["confidence"] <= 1.0
-    assert res["rotation_error_deg"] < 2.0
-    assert res["translation_error_m"] < 0.01
-    assert res["num_inliers"] >= 3 and res["num_matches"] >= res["num_inliers"]
-    png = (out / "demo.png").read_bytes()
-    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
-    assert "rotation error" in r.stdout and "status ok" in r.stdout
+def _demo_run(out, argv=None, infer=None):
+    """One demo run: ``scripts/demo.py``'s ``main(argv)``, else ``run_demo(out)`` with
+    ``infer`` in place of the pipeline's. Returns ``(out, run_demo's return value (None
+    from the script's main), result.json, stdout, the figures drawn)``.
+
+    In this process, at the demo's default frame size: every run shares the compiled
+    encoding and pose programs (the Quickstart's command line in a fresh interpreter is
+    checked on fresh clones)."""
+    figs, real = [], viz.pose_figure
+    text = io.StringIO()
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(text):
+        mp.setattr(viz, "pose_figure", lambda *a, **k: figs.append(real(*a, **k)) or figs[-1])
+        if infer is not None:
+            mp.setattr(demo_mod, "infer", infer)
+        if argv is None:
+            res = demo_mod.run_demo(out)
+        else:
+            res = runpy.run_path(str(ROOT / "scripts" / "demo.py"))["main"](argv)
+    return out, res, json.loads((out / "result.json").read_text()), text.getvalue(), figs
 
 
-def test_demo_invalid_pose_says_why_and_prints_no_errors(tmp_path, monkeypatch, capsys):
-    # the real pipeline, with its answer turned into a failure (as RANSAC without consensus)
+@pytest.fixture(scope="module")
+def default_run(tmp_path_factory):
+    """The demo script with its defaults (but ``--out``)."""
+    out = tmp_path_factory.mktemp("demo")
+    return _demo_run(out, ["--out", str(out)])
+
+
+@pytest.fixture(scope="module")
+def invalid_run(tmp_path_factory):
+    """The demo on the real pipeline, with its answer turned into a failure (as RANSAC
+    without consensus)."""
     real = demo_mod.infer
 
     def failing(params, batch, config):
@@ -44,15 +58,31 @@ def test_demo_invalid_pose_says_why_and_prints_no_errors(tmp_path, monkeypatch, 
                    inliers=np.zeros(np.asarray(out["inliers"]).shape, bool))
         return out
 
-    monkeypatch.setattr(demo_mod, "infer", failing)
-    out = tmp_path / "demo"
-    res = demo_mod.run_demo(out, size=(120, 160))
-    text = capsys.readouterr().out
+    out = tmp_path_factory.mktemp("demo_invalid")
+    return _demo_run(out, infer=failing)
+
+
+def test_demo_recovers_default_pose(default_run):
+    out, _, res, stdout, _ = default_run
+    for k in ("rotation_error_deg", "translation_error_m", "num_matches", "num_inliers",
+              "seconds", "status", "confidence"):
+        assert k in res
+    assert res["valid"] is True and res["status"] == "ok"
+    assert 0.0 < res["confidence"] <= 1.0
+    assert res["rotation_error_deg"] < 2.0
+    assert res["translation_error_m"] < 0.01
+    assert res["num_inliers"] >= 3 and res["num_matches"] >= res["num_inliers"]
+    png = (out / "demo.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    assert "rotation error" in stdout and "status ok" in stdout
+
+
+def test_demo_invalid_pose_says_why_and_prints_no_errors(invalid_run):
+    out, res, saved, text, _ = invalid_run
     assert res["valid"] is False and res["status"] == "no_consensus" == STATUS_NAMES[NO_CONSENSUS]
     assert res["confidence"] == 0.0
     assert res["rotation_error_deg"] is None and res["translation_error_m"] is None
     assert res["T_query_est"] is None
-    saved = json.loads((out / "result.json").read_text())
     assert saved["status"] == "no_consensus" and saved["rotation_error_deg"] is None
     assert "FAILED: no_consensus" in text and demo_mod.STATUS_WHY["no_consensus"] in text
     assert "rotation error" not in text and "translation error" not in text
@@ -64,27 +94,14 @@ def test_status_why_covers_every_failure_code():
     assert set(demo_mod.STATUS_WHY) == set(STATUS_NAMES[1:])
 
 
-def _capture_figures(monkeypatch):
-    from singref6d_jax import viz
-
-    figs, real = [], viz.pose_figure
-    monkeypatch.setattr(viz, "pose_figure", lambda *a, **k: figs.append(real(*a, **k)) or figs[-1])
-    return figs
-
-
 def _depth_axes(fig):
     return [a for a in fig.axes if "depth" in a.get_title()][0]
 
 
-def test_demo_figure_depth_panel_is_the_labelled_crop_coloured_over_the_object(
-        tmp_path, monkeypatch):
+def test_demo_figure_depth_panel_is_the_labelled_crop_coloured_over_the_object(default_run):
     from singref6d_jax.data.synthetic import make_pair
 
-    figs = _capture_figures(monkeypatch)
-    # a small frame, the demo's default pose stage: the pose program is the one of the
-    # subprocess demo above and of the CLI's single pairs (crops are 256x256 whatever the
-    # frame), compiled once for the whole run through the session's compilation cache
-    res = demo_mod.run_demo(tmp_path / "demo", size=(120, 160), verbose=False)
+    _, _, res, _, figs = default_run                           # the script's figure
     assert res["valid"] and len(figs) == 1
     fig = figs[0]
     ax = _depth_axes(fig)
@@ -92,7 +109,7 @@ def test_demo_figure_depth_panel_is_the_labelled_crop_coloured_over_the_object(
     im = ax.images[0]
     assert im.get_array().shape == (256, 256)                  # the crop, not pasted back
     # colour range within the object's own depth (the renderer's, read independently)
-    pair = make_pair("box", axis="z", angle_deg=30.0, hw=(120, 160), seed=0)
+    pair = make_pair("box", axis="z", angle_deg=30.0, hw=(480, 640), seed=0)
     obj = pair.query.depth[pair.query.mask & (pair.query.depth > 0)]
     lo, hi = im.get_clim()
     assert obj.min() - 1e-6 <= lo < hi <= obj.max() + 1e-6
@@ -106,20 +123,8 @@ def test_demo_figure_depth_panel_is_the_labelled_crop_coloured_over_the_object(
     assert "rot err" in fig._suptitle.get_text()
 
 
-def test_demo_figure_of_an_invalid_pose_is_titled_invalid(tmp_path, monkeypatch):
-    real = demo_mod.infer
-
-    def failing(params, batch, config):
-        out = dict(real(params, batch, config))
-        B = np.asarray(out["valid"]).shape[0]
-        out.update(valid=np.zeros(B, bool), status=np.full(B, NO_CONSENSUS, np.int32),
-                   confidence=np.zeros(B, np.float32), T_query=np.asarray(batch["T_ref"]))
-        return out
-
-    monkeypatch.setattr(demo_mod, "infer", failing)
-    figs = _capture_figures(monkeypatch)
-    demo_mod.run_demo(tmp_path / "demo", size=(120, 160), verbose=False)
-    fig = figs[0]
+def test_demo_figure_of_an_invalid_pose_is_titled_invalid(invalid_run):
+    fig = invalid_run[4][0]
     sup = fig._suptitle.get_text()
     assert "pose invalid (no_consensus)" in sup
     assert not re.search(r"err|\d\s*mm\b", sup), sup

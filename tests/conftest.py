@@ -12,11 +12,19 @@ belong here; subprocesses started by tests inherit them through the environment)
   only once, and the tests never read or write the user's ``~/.cache``.
 
 Set ``SINGREF6D_TEST_OPTIMIZE=1`` to run the suite with XLA's full optimisation instead.
+
+Work is shared between the two worker processes (pytest-xdist ``--dist loadgroup``) one
+group of test files at a time: each file is a group of its own (its module fixtures are
+built once), except the files of :data:`SHARED_PROGRAMS`, which compile the same programs
+and run in one process, so that each of those is traced, lowered and compiled once (the
+persistent cache saves only the compile, and only once another process has finished it).
 """
 import atexit
 import os
 import shutil
 import tempfile
+
+import pytest
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # through the environment, so that a subprocess (CLI, demo) lowers the same programs as this
@@ -34,3 +42,32 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 import jax  # noqa: E402
 
 jax.config.update("jax_default_matmul_precision", "highest")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _torch_one_thread():
+    """The PyTorch references run on one thread: the suite runs one worker process per core,
+    and a second torch thread there mostly spins (several times the CPU time of the same
+    forward pass)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+# test file -> group: files that run the same compiled programs. "pose-256": the default
+# pose stage (dense verification, its local search and pattern search) of one pair on
+# 256 x 256 crops with SIFT's 1024 match slots, the most expensive program of the suite
+# (~25 CPU-seconds to trace, lower and compile here), which the demo, the CLI's single
+# pairs, the evaluation command at batch 1 and the quickstart notebook (a subprocess, last:
+# it loads the program from the persistent cache) all run.
+SHARED_PROGRAMS = {name: "pose-256" for name in
+                   ("test_cli.py", "test_demo.py", "test_evaluate.py", "test_notebook.py")}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        name = item.path.name
+        item.add_marker(pytest.mark.xdist_group(SHARED_PROGRAMS.get(name, name)))

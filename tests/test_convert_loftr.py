@@ -21,8 +21,6 @@ from testing.configs import SMALL_LOFTR as SMALL
 from testing.references import kornia_loftr, kornia_loftr_config
 
 jax.config.update("jax_default_matmul_precision", "highest")
-torch.set_num_threads(2)
-
 
 def small_kornia(seed=0):
     # wide BatchNorm statistics so that folding errors would show

@@ -4,13 +4,14 @@ Tolerances. Backbone features, coarse and fine transformer outputs: max|d|/max|r
 (fine windows 2e-5) against kornia in float32 -- the issue's criterion. The coarse
 confidence matrix and the fine keypoints are ill-conditioned in float32 (logits of
 ~100-200 after the 0.1 temperature; sharp fine heatmaps): on these models kornia's own
-float32 result differs from kornia in float64 by 0.7-1.8e-5 (confidence) and 0.2-1.2e-3 px
-(keypoints), so the issue's "1e-5 and 1e-3 px against kornia" cannot be met by ANY float32
-implementation, kornia included. Where a float64 kornia run is affordable (reduced-width
-models) we therefore require our error against kornia-float64 to be at most 1.5x kornia-
-float32's own error (measured: 0.7-1.06x for the confidence, 0.2-0.85x for the keypoints,
-i.e. we are at least as accurate as the reference); for the full-size model we require the
-same coarse match set and differences at that noise level (3e-5, 5e-3 px).
+float32 result (one torch thread) differs from kornia in float64 by 0.8-1.9e-5 (confidence)
+and 0.3-2.3e-3 px (keypoints), so the issue's "1e-5 and 1e-3 px against kornia" cannot be
+met by ANY float32 implementation, kornia included. Where a float64 kornia run is
+affordable (reduced-width models) we therefore require our error against kornia-float64 to
+be at most 1.5x kornia-float32's own error (measured: 1.01-1.22x for the confidence,
+0.37-1.06x for the keypoints, i.e. we are about as accurate as the reference); for the
+full-size model we require the same coarse match set and differences at that noise level
+(3e-5, 5e-3 px).
 """
 
 from __future__ import annotations
@@ -35,11 +36,10 @@ from singref6d_jax.models.loftr.depth_fusion import (normalize_depth_features,
 from singref6d_jax.models.loftr.position_encoding import (frequency_exponent, sine_position_encoding,
                                                           sine_position_encoding_jnp)
 
-from testing.configs import SMALL_LOFTR
+from testing.configs import SMALL_LOFTR, TINY_LOFTR
 from testing.references import kornia_loftr, kornia_loftr_config
 
 jax.config.update("jax_default_matmul_precision", "highest")
-torch.set_num_threads(2)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -173,13 +173,13 @@ def kpt_err(a, b):
 # ----------------------------------------------------------------------------- parity
 
 def test_position_encoding_matches_kornia_both_variants():
+    traced_pe = jax.jit(lambda e: sine_position_encoding_jnp(256, 30, 40, e))   # one compile
     for tbf in (False, True):
         ref = PositionEncodingSine(256, max_shape=(30, 40), temp_bug_fix=tbf).pe[0].permute(1, 2, 0).numpy()
         ours = sine_position_encoding(256, 30, 40, tbf)
         assert np.abs(ours - ref).max() <= 1e-5
         # the traced variant the model uses (exponent as a run-time value)
-        traced = jax.jit(lambda e: sine_position_encoding_jnp(256, 30, 40, e))(
-            jnp.float32(frequency_exponent(256, tbf)))
+        traced = traced_pe(jnp.float32(frequency_exponent(256, tbf)))
         assert np.abs(np.asarray(traced) - ref).max() <= 1e-5
     # the two variants really differ (the flag matters)
     assert np.abs(sine_position_encoding(256, 30, 40, True) - sine_position_encoding(256, 30, 40, False)).max() > 0.1
@@ -219,7 +219,7 @@ def test_parity_full_160x224_outdoor_via_cli(tmp_path):
                       diagnostics=True)
     check_dense_parity(diag, st, 2)
     # float32 noise level (see module docstring): on this model kornia-f32 differs from
-    # kornia-f64 by 6.8e-6 (confidence) and 1.2e-3 px (keypoints); ours by 6.1e-6 / 0.9e-3 px
+    # kornia-f64 by 9.0e-6 (confidence) and 2.3e-3 px (keypoints); ours by 4.4e-6 / 0.8e-3 px
     assert rel(diag["conf_matrix"], st["data"]["conf_matrix"].numpy()) <= 3e-5
     om, km_ = check_match_sets(res, diag, st, out)
     check_fine_features(diag, st, tol=2e-5)
@@ -302,15 +302,16 @@ def test_parity_small_masked_attention_and_confidence(small_kornia_converted):
 
 # ----------------------------------------------------------------------------- masks, depth
 
-# The semantic tests below use direct convolutions (half the compile time of the Winograd
-# default, which the parity tests above cover).
-SMALL_CFG = dataclasses.replace(SMALL_LOFTR, threshold=0.0, num_slots=256, fine_buckets=(),
-                                depth_fusion="none", winograd=False)
+# The semantic tests below use the tiny test architecture (one self/cross pair of 2 heads: the
+# properties they check do not depend on the widths or depths) and direct convolutions (half
+# the compile time of the Winograd default); the parity tests above cover both.
+TINY_CFG = dataclasses.replace(TINY_LOFTR, threshold=0.0, num_slots=256, fine_buckets=(),
+                               depth_fusion="none", winograd=False)
 
 
 @pytest.fixture(scope="module")
-def small_params():
-    return init(jax.random.PRNGKey(0), SMALL_CFG)
+def tiny_params():
+    return init(jax.random.PRNGKey(0), TINY_CFG)
 
 
 def _pair(B, H, W, seed):
@@ -328,7 +329,7 @@ def _lookup(mask, uv):
 STD = (2, 64, 96)
 
 
-def test_no_match_outside_masks_and_empty_mask(small_params):
+def test_no_match_outside_masks_and_empty_mask(tiny_params):
     B, H, W = STD
     i0, i1 = _pair(B, H, W, seed=5)
     rng = np.random.default_rng(0)
@@ -336,8 +337,8 @@ def test_no_match_outside_masks_and_empty_mask(small_params):
     yy, xx = np.mgrid[:H, :W]
     m0 = ((yy - 32) ** 2 / 28 ** 2 + (xx - 45) ** 2 / 40 ** 2 < 1) & (rng.random((B, H, W)) > 0.3)
     m1 = ((yy - 30) ** 2 / 26 ** 2 + (xx - 50) ** 2 / 42 ** 2 < 1) & (rng.random((B, H, W)) > 0.3)
-    plain = match(small_params, SMALL_CFG, i0, i1)
-    masked = match(small_params, SMALL_CFG, i0, i1, jnp.asarray(m0), jnp.asarray(m1))
+    plain = match(tiny_params, TINY_CFG, i0, i1)
+    masked = match(tiny_params, TINY_CFG, i0, i1, jnp.asarray(m0), jnp.asarray(m1))
     pv = np.asarray(plain.valid)
     mv = np.asarray(masked.valid)
     assert mv.sum() > 0, "the masked run must still find matches"
@@ -354,8 +355,8 @@ def test_no_match_outside_masks_and_empty_mask(small_params):
     # the depth-aware path honours the masks too (depth statistics are taken inside them)
     yy3 = np.broadcast_to(yy, (B, H, W))
     depth = jnp.asarray((0.5 + 0.004 * yy3).astype(np.float32))
-    cd = dataclasses.replace(SMALL_CFG, depth_fusion="add", depth_weight=0.5)
-    md = match(small_params, cd, i0, i1, jnp.asarray(m0), jnp.asarray(m1), depth, depth)
+    cd = dataclasses.replace(TINY_CFG, depth_fusion="add", depth_weight=0.5)
+    md = match(tiny_params, cd, i0, i1, jnp.asarray(m0), jnp.asarray(m1), depth, depth)
     dv = np.asarray(md.valid)
     assert dv.sum() > 0
     for b in range(B):
@@ -363,14 +364,14 @@ def test_no_match_outside_masks_and_empty_mask(small_params):
         assert _lookup(m1[b], np.asarray(md.kpts1)[b][dv[b]]).all()
 
     empty = np.zeros((B, H, W), bool)
-    e = match(small_params, SMALL_CFG, i0, i1, jnp.asarray(empty), jnp.asarray(m1))
+    e = match(tiny_params, TINY_CFG, i0, i1, jnp.asarray(empty), jnp.asarray(m1))
     assert int(np.asarray(e.valid).sum()) == 0
     assert all(np.isfinite(np.asarray(a, np.float32)).all() for a in e)
-    e1 = match(small_params, SMALL_CFG, i0, i1, jnp.asarray(m0), jnp.asarray(empty))
+    e1 = match(tiny_params, TINY_CFG, i0, i1, jnp.asarray(m0), jnp.asarray(empty))
     assert int(np.asarray(e1.valid).sum()) == 0
 
 
-def test_depth_fusion_zero_weight_equals_plain_and_positive_weight_differs(small_params):
+def test_depth_fusion_zero_weight_equals_plain_and_positive_weight_differs(tiny_params):
     B, H, W = STD
     i0, i1 = _pair(B, H, W, seed=6)
     rng = np.random.default_rng(1)
@@ -379,18 +380,24 @@ def test_depth_fusion_zero_weight_equals_plain_and_positive_weight_differs(small
     d1 = (0.9 + 0.3 * rng.random((B, H, W))).astype(np.float32)
     d0[:, :5] = 0.0  # invalid pixels
     d0, d1 = jnp.asarray(d0), jnp.asarray(d1)
-    plain = match(small_params, SMALL_CFG, i0, i1)
+    plain = match(tiny_params, TINY_CFG, i0, i1)
     assert int(np.asarray(plain.valid).sum()) > 0
     for fusion in ("add", "pe"):
-        c0 = dataclasses.replace(SMALL_CFG, depth_fusion=fusion, depth_weight=0.0)
-        got = match(small_params, c0, i0, i1, depth0=d0, depth1=d1)
+        c0 = dataclasses.replace(TINY_CFG, depth_fusion=fusion, depth_weight=0.0)
+        got = match(tiny_params, c0, i0, i1, depth0=d0, depth1=d1)
         for a, b in zip(got, plain):
             assert np.array_equal(np.asarray(a), np.asarray(b)), f"{fusion}, w=0 must equal plain"
     for fusion in ("add", "pe"):   # the weight is a run-time value: no recompilation
-        c1 = dataclasses.replace(SMALL_CFG, depth_fusion=fusion, depth_weight=0.5)
-        got = match(small_params, c1, i0, i1, depth0=d0, depth1=d1)
+        c1 = dataclasses.replace(TINY_CFG, depth_fusion=fusion, depth_weight=0.5)
+        got = match(tiny_params, c1, i0, i1, depth0=d0, depth1=d1)
         assert all(np.isfinite(np.asarray(a, np.float32)).all() for a in got)
         assert not np.array_equal(np.asarray(got.kpts1), np.asarray(plain.kpts1)), fusion
+
+
+# jitted (the percentile static), as inside the model: one program per input signature
+# instead of one per eager operation and shape
+_normalize_depth_input = jax.jit(normalize_depth_input, static_argnums=2)
+_normalize_depth_features = jax.jit(normalize_depth_features)
 
 
 def test_depth_input_normalisation_properties():
@@ -398,100 +405,101 @@ def test_depth_input_normalisation_properties():
     d = (0.5 + rng.random((2, 32, 40))).astype(np.float32)
     mask = np.zeros((2, 32, 40), bool)
     mask[:, 4:28, 6:30] = True
-    valid = jnp.asarray(mask & (d > 0))
-    a = np.asarray(normalize_depth_input(jnp.asarray(d), valid, 1.0))
+    valid = mask & (d > 0)
+    a = np.asarray(_normalize_depth_input(d, valid, 1.0))
     assert a.min() >= 0 and a.max() <= 1 and np.all(a[~mask] == 0)
     # invariant to the object's distance and depth extent (affine depth changes)
-    b = np.asarray(normalize_depth_input(jnp.asarray(3.0 * d + 2.0), valid, 1.0))
+    b = np.asarray(_normalize_depth_input(3.0 * d + 2.0, valid, 1.0))
     assert np.abs(a - b).max() <= 1e-5
     # near is bright: the nearest valid pixel maps to 1, the farthest to 0 (0th percentile)
-    c = np.asarray(normalize_depth_input(jnp.asarray(d), valid, 0.0))
+    c = np.asarray(_normalize_depth_input(d, valid, 0.0))
     dm = np.where(mask, d, np.nan)
     for i in range(2):
         assert c[i][np.unravel_index(np.nanargmin(dm[i]), d.shape[1:])] == pytest.approx(1.0)
         assert c[i][np.unravel_index(np.nanargmax(dm[i]), d.shape[1:])] == pytest.approx(0.0)
     # no valid pixel, flat depth -> no NaN
-    z = np.asarray(normalize_depth_input(jnp.asarray(d), jnp.zeros_like(valid), 1.0))
+    z = np.asarray(_normalize_depth_input(d, np.zeros_like(valid), 1.0))
     assert np.all(z == 0)
-    f = np.asarray(normalize_depth_input(jnp.full((1, 8, 8), 2.0), jnp.ones((1, 8, 8), bool), 1.0))
+    f = np.asarray(_normalize_depth_input(np.full((1, 8, 8), 2.0, np.float32),
+                                          np.ones((1, 8, 8), bool), 1.0))
     assert np.all(f == 1.0)
 
 
 def test_depth_feature_normalisation_matches_rgb_spread():
     rng = np.random.default_rng(3)
-    fd = jnp.asarray(50.0 + 30.0 * rng.standard_normal((2, 6, 7, 5)), jnp.float32)
-    fi = jnp.asarray(rng.standard_normal((2, 6, 7, 5)) * np.array([0.5, 1, 2, 3, 0.1]), jnp.float32)
+    fd = (50.0 + 30.0 * rng.standard_normal((2, 6, 7, 5))).astype(np.float32)
+    fi = (rng.standard_normal((2, 6, 7, 5)) * np.array([0.5, 1, 2, 3, 0.1])).astype(np.float32)
     valid = np.ones((2, 6, 7), bool)
     valid[1, :3] = False
-    n = np.asarray(normalize_depth_features(fd, fi, jnp.asarray(valid)))
-    fi_np = np.asarray(fi)
+    n = np.asarray(_normalize_depth_features(fd, fi, valid))
     for b in range(2):
         v = valid[b]
         assert np.abs(n[b][v].mean(0)).max() <= 1e-4
-        assert np.allclose(n[b][v].std(0), fi_np[b][v].std(0), rtol=1e-3)
-    const = np.asarray(normalize_depth_features(jnp.ones((1, 4, 4, 3)), fi[:1, :4, :4, :3]))
+        assert np.allclose(n[b][v].std(0), fi[b][v].std(0), rtol=1e-3)
+    const = np.asarray(_normalize_depth_features(np.ones((1, 4, 4, 3), np.float32),
+                                                 fi[:1, :4, :4, :3]))
     assert np.all(np.isfinite(const)) and np.abs(const).max() <= 1e-6
-    none = np.asarray(normalize_depth_features(fd[:1], fi[:1], jnp.zeros((1, 6, 7), bool)))
+    none = np.asarray(_normalize_depth_features(fd[:1], fi[:1], np.zeros((1, 6, 7), bool)))
     assert np.all(none == 0)
 
 
 # ----------------------------------------------------------------------------- jit, input checks
 
-def test_match_traces_once_per_shape(small_params):
+def test_match_traces_once_per_shape(tiny_params):
     B, H, W = STD
     u0 = (np.asarray(_pair(B, H, W, seed=7)[0]) * 255).astype(np.uint8)   # a signature of its own
     u1 = (np.asarray(_pair(B, H, W, seed=8)[0]) * 255).astype(np.uint8)
     traces = loftr_module._forward_jit._cache_size
     before = traces()
-    a = match(small_params, SMALL_CFG, u0, u1)
+    a = match(tiny_params, TINY_CFG, u0, u1)
     jax.block_until_ready(a)
     assert traces() - before == 1
     # new data, and new run-time scalars: no retrace
-    b = match(small_params, SMALL_CFG, u1, u0)
-    c = match(small_params, dataclasses.replace(SMALL_CFG, threshold=0.3, temperature=0.2,
-                                                temp_bug_fix=True), u0, u1)
+    b = match(tiny_params, TINY_CFG, u1, u0)
+    c = match(tiny_params, dataclasses.replace(TINY_CFG, threshold=0.3, temperature=0.2,
+                                              temp_bug_fix=True), u0, u1)
     jax.block_until_ready((b, c))
     assert traces() - before == 1
-    assert a.kpts0.shape == (B, SMALL_CFG.num_slots, 2) and a.valid.dtype == jnp.bool_
+    assert a.kpts0.shape == (B, TINY_CFG.num_slots, 2) and a.valid.dtype == jnp.bool_
     assert not np.array_equal(np.asarray(a.valid), np.asarray(c.valid))   # the scalars took effect
     # a structural change (another batch size) traces again, once
-    match(small_params, SMALL_CFG, u0[:1], u1[:1])
-    match(small_params, SMALL_CFG, u1[:1], u0[:1])
+    match(tiny_params, TINY_CFG, u0[:1], u1[:1])
+    match(tiny_params, TINY_CFG, u1[:1], u0[:1])
     assert traces() - before == 2
 
 
-def test_bad_inputs_raise(small_params):
+def test_bad_inputs_raise(tiny_params):
     ok = jnp.zeros((2, 64, 64))
     with pytest.raises(ValueError, match="image0.*multiples of 8"):
-        match(small_params, SMALL_CFG, jnp.zeros((2, 60, 64)), ok)
+        match(tiny_params, TINY_CFG, jnp.zeros((2, 60, 64)), ok)
     with pytest.raises(ValueError, match="image1.*multiples of 8"):
-        match(small_params, SMALL_CFG, ok, jnp.zeros((2, 64, 70)))
+        match(tiny_params, TINY_CFG, ok, jnp.zeros((2, 64, 70)))
     with pytest.raises(ValueError, match="image0.*colour.*convert_rgb"):
-        match(small_params, SMALL_CFG, jnp.zeros((2, 64, 64, 3)), ok)
+        match(tiny_params, TINY_CFG, jnp.zeros((2, 64, 64, 3)), ok)
     with pytest.raises(ValueError, match="image1.*batch"):
-        match(small_params, SMALL_CFG, ok, jnp.zeros((3, 64, 64)))
+        match(tiny_params, TINY_CFG, ok, jnp.zeros((3, 64, 64)))
     with pytest.raises(ValueError, match="mask0.*shape"):
-        match(small_params, SMALL_CFG, ok, ok, jnp.ones((2, 32, 64), bool))
+        match(tiny_params, TINY_CFG, ok, ok, jnp.ones((2, 32, 64), bool))
     with pytest.raises(ValueError, match="image0.*dtype"):
-        match(small_params, SMALL_CFG, jnp.zeros((2, 64, 64), jnp.int32), ok)
+        match(tiny_params, TINY_CFG, jnp.zeros((2, 64, 64), jnp.int32), ok)
     with pytest.raises(ValueError, match="depth0.*depth_fusion='none'"):
-        match(small_params, SMALL_CFG, ok, ok, depth0=ok, depth1=ok)
+        match(tiny_params, TINY_CFG, ok, ok, depth0=ok, depth1=ok)
     with pytest.raises(ValueError, match="depth1.*None"):
-        match(small_params, dataclasses.replace(SMALL_CFG, depth_fusion="add"), ok, ok, depth0=ok)
+        match(tiny_params, dataclasses.replace(TINY_CFG, depth_fusion="add"), ok, ok, depth0=ok)
     with pytest.raises(ValueError, match="image0.*shape"):
-        apply(small_params, SMALL_CFG, jnp.zeros((64, 64)), ok)
+        apply(tiny_params, TINY_CFG, jnp.zeros((64, 64)), ok)
     with pytest.raises(ValueError, match="depth_fusion"):
         LoFTRConfig(depth_fusion="concat")
     with pytest.raises(ValueError, match="initial_dim"):
         LoFTRConfig(initial_dim=64)
 
 
-def test_rgb_conversion_flag(small_params):
+def test_rgb_conversion_flag(tiny_params):
     B, H, W = STD
     rgb = (np.random.default_rng(4).random((B, H, W, 3)) * 255).astype(np.uint8)
     gray = (rgb / 255.0).astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
-    a = match(small_params, SMALL_CFG, rgb, rgb, convert_rgb=True)
-    b = match(small_params, SMALL_CFG, jnp.asarray(gray), jnp.asarray(gray))
+    a = match(tiny_params, TINY_CFG, rgb, rgb, convert_rgb=True)
+    b = match(tiny_params, TINY_CFG, jnp.asarray(gray), jnp.asarray(gray))
     assert int(np.asarray(b.valid).sum()) > 0
     assert np.array_equal(np.asarray(a.valid), np.asarray(b.valid))
     np.testing.assert_allclose(np.asarray(a.kpts1), np.asarray(b.kpts1), atol=1e-3)

@@ -7,7 +7,9 @@ torch, kornia's LoFTR modules with the depth fusion written in torch on top of t
 back-projection in NumPy) and runs in float64; ours runs in float32 with the highest matmul
 precision. Both use the same seeded random weights (official DAv2 reduced to D=64 / 4
 blocks, metric head x 2 m; kornia LoFTR reduced to widths 32/48/64 with random BatchNorm
-statistics and LayerNorm affines), converted by our converters.
+statistics and LayerNorm affines), converted by our converters. Our LoFTR runs direct
+convolutions (its two encoding programs compile in under half the time the Winograd default
+takes; that one's parity with kornia is checked in ``tests/test_loftr.py``).
 
 Data: two real photographs (skimage ``chelsea`` and ``astronaut``), each seen in two framings
 of different full-frame sizes (query 120x160, reference 136x176; the box of the reference
@@ -32,7 +34,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import torch
 
 from singref6d_jax.convert.depth import convert_state_dict as convert_dav2
 from singref6d_jax.convert.loftr import convert_state_dict as convert_loftr
@@ -44,7 +45,7 @@ from singref6d_jax.pipeline import PipelineConfig, infer
 from singref6d_jax.pose import RansacConfig, ransac
 
 jax.config.update("jax_default_matmul_precision", "highest")
-torch.set_num_threads(2)
+
 
 QUERY_HW, REF_HW = (120, 160), (136, 176)
 CROP = 128
@@ -102,7 +103,7 @@ def run():
     mcfg = sd.SingRefDepthConfig(depth=dcfg.replace(input_size=INPUT_SIZE))
     depth_params = sd.init(jax.random.PRNGKey(0), mcfg, depth_params=dparams)  # scalers at init
     lcfg = loftr.LoFTRConfig(initial_dim=32, block_dims=(32, 48, 64), threshold=0.0,
-                             num_slots=256, depth_fusion="add")
+                             num_slots=256, depth_fusion="add", winograd=False)
     lparams = convert_loftr({k: v.numpy() for k, v in loftr_ref.state_dict().items()}, lcfg)
     params = {**depth_params, "matcher": lparams}
     cfg = PipelineConfig(depth="learned", matcher="loftr", depth_model=mcfg, loftr=lcfg,

@@ -93,15 +93,31 @@ def test_parity_official_vits_266x700_batch2(tmp_path):
     _check_official(m, params, cfg, (2, 3, 266, 700), [2, 5, 8, 11])
 
 
+@pytest.fixture(scope="module")
+def official_reduced(tmp_path_factory):
+    """``get(metric)``: the reduced official model (D=64, 4 blocks, 2 heads, head width 16) --
+    relative with the MLP FFN, or metric (x20 m) with vitg's SwiGLU FFN -- and its
+    conversion, built once for the parity and the end-to-end tests."""
+    built = {}
+
+    def get(metric):
+        if metric not in built:
+            m = official_dav2(small=True, metric=metric, ffn="swiglu" if metric else "mlp")
+            name = ("depth_anything_v2_metric_hypersim_tiny.pth" if metric
+                    else "depth_anything_v2_tiny.pth")
+            built[metric] = (m, *convert_official(m, tmp_path_factory.mktemp("official"), name,
+                                                  num_heads=2, layer_idx=[0, 1, 2, 3]))
+        return built[metric]
+    return get
+
+
 @pytest.mark.parametrize("metric,ffn", [(False, "mlp"), (True, "swiglu")])
-def test_parity_official_reduced(tmp_path, metric, ffn):
+def test_parity_official_reduced(official_reduced, metric, ffn):
     """Reduced official model (D=64, 4 blocks, 2 heads, head width 16), batch 2: relative at
     182x252 (13x18 grid: bicubic downsampling of the 37x37 position grid) and 518x266
     (37x19: the 37-row axis is still resampled); metric (x20 m, with vitg's SwiGLU FFN) at
     518x266."""
-    m = official_dav2(small=True, metric=metric, ffn=ffn)
-    name = "depth_anything_v2_metric_hypersim_tiny.pth" if metric else "depth_anything_v2_tiny.pth"
-    params, cfg = convert_official(m, tmp_path, name, num_heads=2, layer_idx=[0, 1, 2, 3])
+    m, params, cfg = official_reduced(metric)
     assert cfg.metric == metric and cfg.max_depth == (20.0 if metric else 1.0) and cfg.ffn == ffn
     for shape in [(2, 3, 518, 266)] if metric else [(2, 3, 182, 252), (2, 3, 518, 266)]:
         _check_official(m, params, cfg, shape, [0, 1, 2, 3])
@@ -170,15 +186,14 @@ def test_parity_huggingface(tmp_path, metric):
 
 
 @pytest.mark.parametrize("metric", [False, True])
-def test_predict_depth_matches_infer_image(tmp_path, metric):
+def test_predict_depth_matches_infer_image(official_reduced, metric):
     """End to end on a real photograph (skimage chelsea, 300x451 -> 518x784): our jitted
     preprocessing + forward + align-corners resize vs the official ``infer_image`` (which
-    takes BGR and resizes with cv2.INTER_CUBIC), batch 2 (the image and its mirror)."""
+    takes BGR and resizes with cv2.INTER_CUBIC), batch 2 (the image and its mirror), on the
+    reduced official models of the parity test above."""
     import skimage.data
 
-    m = official_dav2(small=True, metric=metric, seed=3)
-    params, cfg = convert_official(m, tmp_path, "dav2_metric_hypersim.pth" if metric else "dav2.pth",
-                                   num_heads=2, layer_idx=[0, 1, 2, 3])
+    m, params, cfg = official_reduced(metric)
     rgb = skimage.data.chelsea()
     batch = np.stack([rgb, rgb[:, ::-1]])
     # preprocessing alone (our cubic resize emulates cv2.INTER_CUBIC)
@@ -244,8 +259,9 @@ def test_hook_in_parent_module_identity_and_addressable_features(tiny):
     assert [f.shape for f in feats["F_fused"]] == [(2, 32, 48, C), (2, 16, 24, C), (2, 8, 12, C), (2, 4, 6, C)]
     assert feats["pre"].shape == (2, 56, 84)
     np.testing.assert_array_equal(np.asarray(jax.nn.relu(feats["pre"])), np.asarray(out))
-    # the hook really feeds the fusion: a non-zero scaler changes the output
-    pp["zero_convs_2"] = {"kernel": jnp.full((1, 1, C, C), 0.5), "bias": jnp.zeros((C,))}
+    # the hook really feeds the fusion: a non-zero scaler changes the output (float32 as the
+    # zeros above: a weakly typed jnp.full would retrace and recompile ``run``)
+    pp["zero_convs_2"] = {"kernel": np.full((1, 1, C, C), 0.5, np.float32), "bias": jnp.zeros((C,))}
     out2, _ = run({"params": pp}, x)
     assert float(jnp.abs(out2 - base).max()) > 1e-3
 
@@ -289,13 +305,14 @@ def test_attention_chunking_equals_unchunked(tiny, B, chunk):
     cfg, params = tiny
     x = jax.random.normal(jax.random.PRNGKey(B), (B, 56, 84, 3))
     ref_d, ref_f = _apply(params, cfg.replace(attn_q_chunk=0), x)
-    d, f = _apply(params, cfg.replace(attn_q_chunk=chunk), x)
+    # one trace gives both the program that runs and the jaxpr inspected below
+    traced = _apply.trace(params, cfg.replace(attn_q_chunk=chunk), x)
+    d, f = traced.lower().compile()(params, x)
     assert rel_err(d, ref_d) <= 1e-6
     for (t, c), (rt, rc) in zip(f["encoder"], ref_f["encoder"]):
         assert rel_err(t, rt) <= 1e-6 and rel_err(c, rc) <= 1e-6
     # both code paths are covered: only the 39-step case runs as a loop
-    jaxpr = str(jax.make_jaxpr(lambda xx: da.apply(params, cfg.replace(attn_q_chunk=chunk), xx))(x))
-    assert ("scan" in jaxpr) == (B * -(-25 // chunk) > 32)
+    assert ("scan" in str(traced.jaxpr)) == (B * -(-25 // chunk) > 32)
 
 
 def test_predict_depth_traces_once_per_shape(tiny):

@@ -192,10 +192,10 @@ def test_scaled_depth_bf16_deviation_within_autocast(dav2, dav2_outputs):
     _, params, cfg = dav2
     dcfg = sd.SingRefDepthConfig(depth=cfg)
     p = sd.init(jax.random.key(0), dcfg, depth_params=params)
-    leaves, tree = jax.tree_util.tree_flatten(p["scaler"])
-    keys = jax.random.split(jax.random.key(1), len(leaves))
-    p["scaler"] = jax.tree_util.tree_unflatten(
-        tree, [l + 0.05 * jax.random.normal(k, l.shape) for l, k in zip(leaves, keys)])
+    # perturbed in NumPy: an eager jax.random draw per leaf shape compiles a program each
+    rng = np.random.default_rng(1)
+    p["scaler"] = jax.tree_util.tree_map(
+        lambda l: l + np.float32(0.05) * rng.standard_normal(l.shape, np.float32), p["scaler"])
     x, t32, tbf, _ = dav2_outputs
     x = jnp.asarray(x)
     bcfg = dcfg.replace(depth=cfg.replace(dtype="bfloat16"))
@@ -238,8 +238,8 @@ def _iou(a, b):
 def loftr_pair(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("loftr")
     # the reduced-width outdoor architecture (testing.configs.SMALL_LOFTR): kornia under
-    # bf16 autocast takes ~5 s on it (192 x 256) on a CPU without bf16 units, minutes at
-    # full width
+    # bf16 autocast takes ~9 s on it (192 x 256, one thread) on a CPU without bf16 units,
+    # minutes at full width
     km = kornia_loftr(kornia_loftr_config(small=True, thr=0.0), seed=0)
     src = tmp / "outdoor_ds.ckpt"
     torch.save({"state_dict": {f"matcher.{k}": v for k, v in km.state_dict().items()}}, src)
@@ -261,7 +261,9 @@ def loftr_coarse(loftr_pair):
     """kornia's coarse match sets in float32 and under bf16 autocast, and ours in float32,
     computed once for every CPU strategy."""
     km, params, cfg, a, b = loftr_pair
-    cfg = dataclasses.replace(cfg, threshold=0.0, depth_fusion="none")
+    # no fine buckets: one fine-stage branch instead of three in each compiled program (the
+    # coarse matches are selected before the fine stage, so they are the same)
+    cfg = dataclasses.replace(cfg, threshold=0.0, depth_fusion="none", fine_buckets=())
     ta = torch.from_numpy(a[None, None].astype(np.float32) / 255.0)
     tb = torch.from_numpy(b[None, None].astype(np.float32) / 255.0)
     with torch.inference_mode():
@@ -335,11 +337,19 @@ def test_cli_precision_flag():
         ap.parse_args(["depth", "x.png", "--precision", "fp16"])
 
 
-def test_training_model_precision():
+def test_training_model_precision(tmp_path):
     """``--model.precision`` sets the compute dtype of the trained depth model; the recorded
-    architecture stays float32 and the bf16 depth is close to, not equal to, float32."""
+    architecture stays float32 and the bf16 depth is close to, not equal to, float32.
+    (The model is the suite's tiny DAv2 encoder, given as converted ``--model.weights``: the
+    knob does not depend on the encoder's size. Its fusion width is ViT-S's 64, so the
+    scaler-init program is the one the scaled-depth test above compiled.)"""
+    from singref6d_jax.checkpoint import save_npz
     from singref6d_jax.train import TrainConfig, build_model
-    cfgs = {p: TrainConfig.create(**{"model.precision": p, "model.input_size": 56})
+    dcfg = TINY_DAV2.replace(features=64)
+    npz, _ = save_npz(tmp_path / "tiny_dav2.npz", da.init(jax.random.key(1), dcfg),
+                      dcfg.to_dict(), kind=da.CHECKPOINT_KIND)
+    cfgs = {p: TrainConfig.create(**{"model.precision": p, "model.input_size": 56,
+                                     "model.weights": str(npz)})
             for p in ("float32", "bfloat16")}
     assert cfgs["bfloat16"].model.precision == "bfloat16"
     with pytest.raises(ValueError, match="model.precision"):
@@ -349,6 +359,7 @@ def test_training_model_precision():
     for p, c in cfgs.items():
         spec = build_model(c, jax.random.key(0))
         assert spec.config["depth"]["dtype"] == "float32"
+        assert spec.config["depth"]["embed_dim"] == dcfg.embed_dim
         outs[p] = np.asarray(jax.jit(spec.apply)(spec.params, rgb))
     d = np.abs(outs["bfloat16"] - outs["float32"]).max() / np.abs(outs["float32"]).max()
     assert 0 < d < 5e-2

@@ -344,7 +344,7 @@ def _pose_program(cfg: PipelineConfig):
     depth, matcher or thresholds share one compiled pose program."""
     v, thresholds = (None, None) if cfg.verify is None else split_thresholds(cfg.verify)
     program = PipelineConfig(depth="oracle", matcher="sift", crop_size=cfg.crop_size,
-                             ransac=cfg.ransac, verify=v, sift=_ENCODING_SIFT)
+                             ransac=cfg.ransac, verify=v)
     return program, thresholds
 
 

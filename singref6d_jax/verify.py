@@ -408,16 +408,36 @@ def perturbation_rotations(angles: tuple) -> np.ndarray:
     return np.asarray(out, np.float32).reshape(-1, 3, 3)
 
 
+def _nearest(p, dst, ok_d):
+    """Brute-force nearest neighbours of ``p`` ``[K, M, 3]`` among the points ``dst``
+    ``[N, 3]`` where ``ok_d`` ``[N]``: ``(index [K, M] int32, squared distance [K, M])``, the
+    first index on ties; ``(0, inf)`` when no point is ``ok_d``.
+
+    A running minimum over the ``N`` candidates, each step elementwise on ``[K, M]``: the
+    ``[K, M, N]`` distance array of one matrix product and an argmin over its last axis took
+    several times as long on a CPU (the perturbed candidates' ICP, ``K`` = 144, ``M`` = ``N``
+    = 256, was most of the default pose stage's run time)."""
+    pp = jnp.sum(p * p, -1)
+    dd = jnp.where(ok_d, jnp.sum(dst * dst, -1), jnp.inf)
+
+    def step(n, carry):
+        best, idx = carry
+        d2 = pp + dd[n] - 2.0 * (p[..., 0] * dst[n, 0] + p[..., 1] * dst[n, 1]
+                                 + p[..., 2] * dst[n, 2])
+        closer = d2 < best
+        return jnp.where(closer, d2, best), jnp.where(closer, n, idx)
+
+    init = (jnp.full(pp.shape, jnp.inf, jnp.float32), jnp.zeros(pp.shape, jnp.int32))
+    best, idx = jax.lax.fori_loop(0, dst.shape[0], step, init, unroll=8)
+    return idx, best
+
+
 def icp(T, src, ok_s, dst, ok_d, *, iters: int, max_dist):
     """Trimmed point-to-point ICP of ``src`` onto ``dst`` (``[M, 3]`` each) from each of
     ``T`` ``[K, 4, 4]``; pairs farther than ``max_dist`` are dropped. Returns ``[K, 4, 4]``."""
     def step(_, T):
         p = transform_points(T, src[None])                                  # [K, M, 3]
-        d2 = (jnp.sum(p * p, -1)[..., None] + jnp.sum(dst * dst, -1)[None, None]
-              - 2.0 * jnp.einsum("kmi,ni->kmn", p, dst, precision="highest"))
-        d2 = jnp.where(ok_d[None, None], d2, jnp.inf)
-        nn = jnp.argmin(d2, -1)                                             # [K, M]
-        dmin = jnp.take_along_axis(d2, nn[..., None], -1)[..., 0]
+        nn, dmin = _nearest(p, dst, ok_d)                                   # [K, M]
         wgt = (ok_s[None] & (dmin < max_dist * max_dist)).astype(jnp.float32)
         Tn, okn = weighted_procrustes(jnp.broadcast_to(src, p.shape), dst[nn], wgt)
         return jnp.where((okn & (jnp.sum(wgt, -1) >= 3))[:, None, None], Tn, T)

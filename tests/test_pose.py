@@ -1,23 +1,39 @@
 import functools
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 from scipy.spatial.transform import Rotation
 
 from singref6d_jax import pose
-from singref6d_jax.geometry import rotation_error
 from testing.problems import rigid_problem
 
 _problem = functools.partial(rigid_problem, outlier_frac=0.6)   # 60 % outliers unless given
-# jitted, as RANSAC and ICP call it (one small program per point count; run eagerly, op by
-# op, each new count compiles every primitive again)
+# The library's functions run jitted, as RANSAC and ICP call them, and the tests' own
+# arithmetic in NumPy: run eagerly, op by op, every primitive compiles again for each new
+# shape. Each point count compiles its own program (RANSAC's take seconds each), so the
+# problems share counts: P slots for Procrustes (fewer points padded with zero weights), and
+# N points for RANSAC in the default configuration, with ``valid`` given (ALL: the default
+# None is another signature, which the other configurations' problems keep).
 _procrustes = jax.jit(pose.weighted_procrustes)
-# the RANSAC problems of the default configuration have N points, so that they share one
-# compiled program (each point count compiles its own, seconds each)
+_spectral_filter = jax.jit(pose.spectral_filter, static_argnames=("sigma", "iters"))
+_span_ratio = jax.jit(pose.span_ratio)
+P = 64
 N = 300
+ALL = np.ones(N, bool)
+
+
+def _angle_deg(A, B):
+    """Geodesic angle (degrees) between rotations ``[..., 3, 3]`` (or the rotation blocks of
+    ``[..., 4, 4]`` poses), as ``geometry.rotation_error``: ``atan2(|skew|, trace - 1)`` of
+    ``A^T B``."""
+    A = np.asarray(A, np.float64)[..., :3, :3]
+    B = np.asarray(B, np.float64)[..., :3, :3]
+    M = np.einsum("...ji,...jk->...ik", A, B)
+    w = np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0],
+                  M[..., 1, 0] - M[..., 0, 1]], -1)
+    return np.rad2deg(np.arctan2(np.linalg.norm(w, axis=-1), np.trace(M, 0, -2, -1) - 1.0))
 
 
 @settings(max_examples=25, deadline=None)
@@ -28,11 +44,14 @@ def test_procrustes_exact_noiseless(seed, n):
     t = rng.normal(size=3)
     src = rng.normal(size=(n, 3))
     dst = src @ R.T + t
-    T, ok = _procrustes(src.astype(np.float32), dst.astype(np.float32))
+    pad = np.zeros((P - n, 3))                           # n points in P slots
+    T, ok = _procrustes(np.r_[src, pad].astype(np.float32), np.r_[dst, pad].astype(np.float32),
+                        (np.arange(P) < n).astype(np.float32))
+    T = np.asarray(T)
     assert bool(ok)
-    np.testing.assert_allclose(np.asarray(T[:3, :3]), R, atol=2e-4)
-    np.testing.assert_allclose(np.asarray(T[:3, 3]), t, atol=2e-4)
-    assert abs(np.linalg.det(np.asarray(T[:3, :3])) - 1) < 1e-4
+    np.testing.assert_allclose(T[:3, :3], R, atol=2e-4)
+    np.testing.assert_allclose(T[:3, 3], t, atol=2e-4)
+    assert abs(np.linalg.det(T[:3, :3]) - 1) < 1e-4
 
 
 @settings(max_examples=15, deadline=None)
@@ -45,36 +64,36 @@ def test_procrustes_permutation_and_zero_weight_padding(seed):
     T1, _ = _procrustes(src, dst, w)
     perm = rng.permutation(20)
     T2, _ = _procrustes(src[perm], dst[perm], w[perm])
-    pad = rng.normal(size=(13, 3)).astype(np.float32) * 100
+    pad = rng.normal(size=(P - 20, 3)).astype(np.float32) * 100
     T3, _ = _procrustes(np.concatenate([src, pad]), np.concatenate([dst, -pad]),
-                                     np.concatenate([w, np.zeros(13, np.float32)]))
+                        np.concatenate([w, np.zeros(P - 20, np.float32)]))
     np.testing.assert_allclose(T1, T2, atol=1e-5)
     np.testing.assert_allclose(T1, T3, atol=1e-5)
 
 
 def test_procrustes_reflection_safe_and_zero_weight():
     rng = np.random.default_rng(0)
-    src = rng.normal(size=(30, 3)).astype(np.float32)
+    src = rng.normal(size=(20, 3)).astype(np.float32)    # the count of the test above
     dst = src * np.array([1, 1, -1], np.float32)          # a mirror: best proper rotation
     T, ok = _procrustes(src, dst)
-    assert bool(ok) and np.linalg.det(np.asarray(T[:3, :3])) > 0.999
-    T, ok = _procrustes(src, dst, np.zeros(30, np.float32))
+    assert bool(ok) and np.linalg.det(np.asarray(T)[:3, :3]) > 0.999
+    T, ok = _procrustes(src, dst, np.zeros(20, np.float32))
     assert not bool(ok)
     np.testing.assert_array_equal(np.asarray(T), np.eye(4))
     # batched
     Tb, okb = _procrustes(np.stack([src, src]), np.stack([src + 1, dst]))
     assert Tb.shape == (2, 4, 4) and okb.shape == (2,)
-    np.testing.assert_allclose(np.asarray(Tb[0, :3, 3]), [1, 1, 1], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(Tb)[0, :3, 3], [1, 1, 1], atol=1e-5)
 
 
 @pytest.mark.parametrize("prefilter", [None, "spectral"])
 def test_ransac_60pct_outliers(prefilter):
     src, dst, R, t, inl = _problem(1, n=N, outlier_frac=0.6)
     cfg = pose.RansacConfig(prefilter=prefilter)
-    res = pose.solve_pose(jax.random.PRNGKey(0), src, dst, cfg=cfg)
+    res = pose.solve_pose(jax.random.PRNGKey(0), src, dst, ALL, cfg=cfg)
     assert bool(res.valid)
-    assert np.rad2deg(float(rotation_error(res.T[:3, :3], R.astype(np.float32)))) < 1.0
-    assert np.linalg.norm(np.asarray(res.T[:3, 3]) - t) < 0.002
+    assert _angle_deg(res.T, R) < 1.0
+    assert np.linalg.norm(np.asarray(res.T)[:3, 3] - t) < 0.002
     found = np.asarray(res.inliers)
     assert (found & inl).sum() > 0.9 * inl.sum()      # recovers the true inliers
     assert int(res.num_inliers) == found.sum()
@@ -90,7 +109,7 @@ def test_ransac_padding_and_determinism():
     b = pose.solve_pose(k, np.r_[src, pad], np.r_[dst, -pad], valid)
     np.testing.assert_array_equal(np.asarray(a.T), np.asarray(b.T))
     assert not np.asarray(a.inliers)[n:].any()
-    assert np.rad2deg(float(rotation_error(a.T[:3, :3], R.astype(np.float32)))) < 1.5
+    assert _angle_deg(a.T, R) < 1.5
     # NaN entries that are marked valid are ignored rather than poisoning the result
     src2 = np.r_[src, pad].copy()
     src2[n:] = np.nan
@@ -123,12 +142,12 @@ def test_ransac_batched_matches_single():
     res = pose.solve_pose(jax.random.PRNGKey(1), src, dst)
     assert res.T.shape == (2, 4, 4) and res.valid.shape == (2,)
     for b in range(2):
-        assert np.rad2deg(float(rotation_error(res.T[b, :3, :3], p[b][2].astype(np.float32)))) < 1.0
+        assert _angle_deg(np.asarray(res.T)[b], p[b][2]) < 1.0
 
 
 def test_spectral_filter_ranks_inliers():
     src, dst, _, _, inl = _problem(7, n=400, outlier_frac=0.5)
-    s = np.asarray(pose.spectral_filter(src, dst, np.ones(400, bool), sigma=0.01))
+    s = np.asarray(_spectral_filter(src, dst, np.ones(400, bool), sigma=0.01))
     assert s[inl].mean() > 5 * s[~inl].mean()
 
 
@@ -139,7 +158,8 @@ def test_one_trace_per_shape():
         traces.append(s.shape)
         return pose.ransac(key, s, d, v, cfg=pose.RansacConfig(num_hypotheses=64))
 
-    jf = jax.jit(f)
+    # traced as a call traces (the same cache), not compiled: the traces are what is counted
+    jf = jax.jit(f).trace
     for seed in range(3):
         src, dst, *_ = _problem(seed, n=100)
         jf(jax.random.PRNGKey(seed), src, dst, np.ones(100, bool))
@@ -176,7 +196,7 @@ def test_mirrored_cloud_has_no_rigid_answer_and_is_rejected():
     rng = np.random.default_rng(3)
     src = (rng.uniform(-0.1, 0.1, (N, 3)) + [0, 0, 0.6]).astype(np.float32)
     dst = src * np.array([-1, 1, 1], np.float32)
-    res = pose.solve_pose(jax.random.PRNGKey(0), src, dst)
+    res = pose.solve_pose(jax.random.PRNGKey(0), src, dst, ALL)
     assert not bool(res.valid)
     assert int(res.status) == status_codes.NO_CONSENSUS
     np.testing.assert_array_equal(np.asarray(res.T), np.eye(4, dtype=np.float32))
@@ -189,7 +209,7 @@ def test_mirrored_cloud_has_no_rigid_answer_and_is_rejected():
 def test_status_codes_of_each_failure():
     src, dst, R, t, inl = _problem(0, n=N, outlier_frac=0.3)
     key = jax.random.PRNGKey(1)
-    ok = pose.solve_pose(key, src, dst)
+    ok = pose.solve_pose(key, src, dst, ALL)
     assert bool(ok.valid) and int(ok.status) == status_codes.OK
     assert 0.6 < float(ok.confidence) <= 1.0          # the inlier fraction (70 % inliers)
     two = np.zeros(N, bool)
@@ -198,7 +218,7 @@ def test_status_codes_of_each_failure():
     assert int(r.status) == status_codes.TOO_FEW_MATCHES and not bool(r.valid)
     rng = np.random.default_rng(0)
     noise = rng.uniform(-0.1, 0.1, (N, 3)).astype(np.float32)
-    r = pose.solve_pose(key, src, noise)
+    r = pose.solve_pose(key, src, noise, ALL)
     assert int(r.status) == status_codes.NO_CONSENSUS and not bool(r.valid)
     # all inliers on a line (plus outliers): rotation about the line is unobservable
     line = np.zeros((N, 3), np.float32)
@@ -207,7 +227,7 @@ def test_status_codes_of_each_failure():
     dst_l = line @ R.T.astype(np.float32) + t.astype(np.float32)
     mixed = np.where((np.arange(N) < 2 * N // 3)[:, None], dst_l, noise)
     r = pose.solve_pose(key, line + rng.normal(0, 1e-3, line.shape).astype(np.float32),
-                        mixed.astype(np.float32))
+                        mixed.astype(np.float32), ALL)
     assert int(r.status) in (status_codes.DEGENERATE_INLIERS, status_codes.NO_CONSENSUS)
     assert not bool(r.valid)
     # a few inliers among many: enough in count but not in fraction
@@ -221,8 +241,8 @@ def test_span_ratio_line_patch_and_object():
     rng = np.random.default_rng(0)
     obj = rng.uniform(-0.1, 0.1, (400, 3)).astype(np.float32)
     allv = np.ones(400, bool)
-    assert float(pose.span_ratio(obj, allv, allv)) > 0.5
+    assert float(_span_ratio(obj, allv, allv)) > 0.5
     near = np.linalg.norm(obj, axis=1) < 0.02                   # a small patch
-    assert float(pose.span_ratio(obj, near, allv)) < 0.15
+    assert float(_span_ratio(obj, near, allv)) < 0.15
     line = np.abs(obj[:, 1]) + np.abs(obj[:, 2]) < 0.01          # a thin rod along x
-    assert float(pose.span_ratio(obj, line, allv)) < 0.05
+    assert float(_span_ratio(obj, line, allv)) < 0.05

@@ -10,12 +10,19 @@ from scipy.spatial.transform import Rotation
 
 from singref6d_jax import pose, status
 from singref6d_jax.data.synthetic import make_pair
-from singref6d_jax.geometry import rotation_error, transform_points
 from singref6d_jax.roi import luma
-from singref6d_jax.verify import (VerifyConfig, View, consistency, make_verifier, object_points,
-                                  perturbation_rotations, rotation_grid, split_thresholds)
+from singref6d_jax.verify import (VerifyConfig, View, _nearest, consistency, make_verifier,
+                                  object_points, perturbation_rotations, rotation_grid,
+                                  split_thresholds)
 
 HW = (120, 160)
+
+# The library's functions run compiled, and the tests' own arithmetic in NumPy: run eagerly,
+# every jax.numpy op compiles a small program of its own for each new shape.
+_object_points = jax.jit(object_points, static_argnums=2)
+_consistency = jax.jit(consistency)
+# the pipeline's grey image (BT.601 luma in [0, 1])
+_gray = jax.jit(lambda rgb: luma(rgb) / 255.0)
 
 
 @pytest.fixture(scope="module")
@@ -23,15 +30,38 @@ def pair():
     return make_pair("mug", axis="x", angle_deg=40, hw=HW, distance=0.3, seed=2)
 
 
-def _gray(rgb):
-    return luma(rgb) / 255.0          # the pipeline's grey image (BT.601 luma in [0, 1])
-
-
 def _views(p):
-    return (View(jnp.asarray(p.query.depth), jnp.asarray(p.query.mask), jnp.asarray(p.query.K),
-                 _gray(p.query.rgb)),
-            View(jnp.asarray(p.ref.depth), jnp.asarray(p.ref.mask), jnp.asarray(p.ref.K),
-                 _gray(p.ref.rgb)))
+    return tuple(View(v.depth, v.mask, v.K, np.asarray(_gray(v.rgb))) for v in (p.query, p.ref))
+
+
+@pytest.fixture(scope="module")
+def points(pair):
+    """128 object points of the pair's query view (``object_points`` with key 0), drawn
+    without the gray image, which it does not read: the program of the small-mask test."""
+    vq = _views(pair)[0]._replace(gray=None)
+    pts, ok, _ = map(np.asarray, _object_points(jax.random.PRNGKey(0), vq, 128))
+    return pts, ok
+
+
+def _angle_deg(A, B):
+    """Geodesic angle (degrees) between the rotations of ``A`` and ``B`` (``[..., 3, 3]`` or
+    ``[..., 4, 4]``), as ``geometry.rotation_error``: ``atan2(|skew|, trace - 1)`` of
+    ``A^T B``."""
+    A = np.asarray(A, np.float64)[..., :3, :3]
+    B = np.asarray(B, np.float64)[..., :3, :3]
+    M = np.einsum("...ji,...jk->...ik", A, B)
+    w = np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0],
+                  M[..., 1, 0] - M[..., 0, 1]], -1)
+    return np.rad2deg(np.arctan2(np.linalg.norm(w, axis=-1), np.trace(M, 0, -2, -1) - 1.0))
+
+
+def _built(vq, vr, cfg):
+    """The verifier ``make_verifier`` builds for ``cfg``, for its static fields only: built
+    while tracing (``eval_shape``), so nothing runs or compiles."""
+    out = []
+    jax.eval_shape(lambda vq, vr: out.append(make_verifier(jax.random.PRNGKey(0), vq, vr, cfg)),
+                   vq, vr)
+    return out[0]
 
 
 # Each check builds its verifier inside one compiled program (as the pipeline does): run
@@ -51,18 +81,24 @@ def _scores(key, vq, vr, Ts, cfg):
 
 @partial(jax.jit, static_argnames=("cfg",))
 def _hypotheses(key, vq, vr, cfg):
-    """The geometric hypotheses of ``make_verifier(key, vq, vr, cfg)`` and their confidence."""
-    ver = make_verifier(key, vq, vr, cfg)
-    return ver.hypotheses, ver.score(ver.hypotheses, jnp.zeros(ver.hypotheses.shape[0]))[1]
+    """The geometric hypotheses of ``make_verifier(key, vq, vr, cfg)``."""
+    return make_verifier(key, vq, vr, cfg).hypotheses
 
 
+# The verified RANSAC also returns the verifier's geometric hypotheses and their confidence
+# (None without): a test that checks both gets them from one program, not from two.
 @partial(jax.jit, static_argnames=("rcfg", "vcfg"))
 def _verified_ransac_jit(key_v, key, src, dst, valid, vq, vr, th, rcfg, vcfg):
-    return pose.ransac(key, src, dst, valid, cfg=rcfg,
-                       verify=make_verifier(key_v, vq, vr, vcfg, th))
+    ver = make_verifier(key_v, vq, vr, vcfg, th)
+    res = pose.ransac(key, src, dst, valid, cfg=rcfg, verify=ver)
+    if not vcfg.geometric:
+        return res, None, None
+    hyp = ver.hypotheses
+    return res, hyp, ver.score(hyp, jnp.zeros(hyp.shape[0]))[1]
 
 
 def _verified_ransac(key_v, key, src, dst, valid, vq, vr, rcfg, vcfg):
+    """``(PoseResult, hypotheses, their confidence)``."""
     program, th = split_thresholds(vcfg)
     return _verified_ransac_jit(key_v, key, src, dst, valid, vq, vr, th, rcfg, program)
 
@@ -92,7 +128,7 @@ def _wrong_hypotheses(p):
 
 def test_verification_ranks_the_true_pose_first(pair):
     vq, vr = _views(pair)
-    Ts = jnp.asarray(_wrong_hypotheses(pair))
+    Ts = _wrong_hypotheses(pair)
     rank, conf, accept, _ = _scores(jax.random.PRNGKey(0), vq, vr, Ts, VerifyConfig())
     rank, conf, accept = map(np.asarray, (rank, conf, accept))
     assert np.argmax(rank) == 0 and conf[0] > conf[1:].max() + 0.2
@@ -100,38 +136,40 @@ def test_verification_ranks_the_true_pose_first(pair):
     assert np.all(np.isfinite(conf)) and np.all((0 <= conf) & (conf <= 1))
 
 
-def test_consistency_counts_free_space_and_silhouette_violations(pair):
+def test_consistency_counts_free_space_and_silhouette_violations(pair, points):
     vq, vr = _views(pair)
-    pts, ok, _ = object_points(jax.random.PRNGKey(0), vq, 128)
+    pts, ok = points
     assert int(ok.sum()) == 128
-    T = jnp.asarray(pair.T_q2r)[None]
-    good, bad, _ = consistency(T, pts, ok, vr, 0.005)
+    T = pair.T_q2r[None]
+    good, bad, _ = map(np.asarray, _consistency(T, pts, ok, vr, 0.005))
     # moved 5 cm towards the reference camera: in front of the visible surface everywhere
     Tn = np.array(pair.T_q2r, np.float32)
     Tn[2, 3] -= 0.05
-    g2, b2, _ = consistency(jnp.asarray(Tn)[None], pts, ok, vr, 0.005)
+    g2, b2, _ = map(np.asarray, _consistency(Tn[None], pts, ok, vr, 0.005))
     # moved sideways by 30 cm: outside the reference mask
     Ts = np.array(pair.T_q2r, np.float32)
     Ts[0, 3] += 0.3
-    g3, b3, _ = consistency(jnp.asarray(Ts)[None], pts, ok, vr, 0.005)
+    g3, b3, _ = map(np.asarray, _consistency(Ts[None], pts, ok, vr, 0.005))
     assert float(good[0]) > 0.3 and float(bad[0]) < 0.05
     assert float(g2[0]) < 0.05 and float(b2[0]) > 0.5
     assert float(g3[0]) == 0.0 and float(b3[0]) == 1.0
     # the view's images are read at the same pixels: their sizes must agree
     with pytest.raises(ValueError, match=r"view_b.depth: got shape \(60, 80\), expected the "
                                          r"mask's \(120, 160\)"):
-        consistency(T, pts, ok, vr._replace(depth=vr.depth[::2, ::2]), 0.005)
+        _consistency(T, pts, ok, vr._replace(depth=vr.depth[::2, ::2]), 0.005)
     with pytest.raises(ValueError, match=r"gray_b: got shape \(120, 80\)"):
-        consistency(T, pts, ok, vr, 0.005, jnp.zeros(128), vr.gray[:, ::2])
+        _consistency(T, pts, ok, vr, 0.005, np.zeros(128, np.float32), vr.gray[:, ::2])
 
 
 def test_object_points_pad_small_masks():
-    depth = jnp.ones((16, 16))
-    mask = jnp.zeros((16, 16), bool).at[3:5, 3:5].set(True)
-    pts, ok, uv = object_points(jax.random.PRNGKey(0), View(depth, mask, jnp.eye(3)), 10)
-    np.testing.assert_array_equal(np.sort(np.asarray(uv[np.asarray(ok)]), 0)[[0, -1]],
-                                  [[3, 3], [4, 4]])
-    assert int(ok.sum()) == 4 and np.all(np.isfinite(np.asarray(pts)))
+    # the image size and point count of the pair's sample (one program)
+    depth = np.ones(HW, np.float32)
+    mask = np.zeros(HW, bool)
+    mask[3:5, 3:5] = True
+    view = View(depth, mask, np.eye(3, dtype=np.float32))
+    pts, ok, uv = map(np.asarray, _object_points(jax.random.PRNGKey(0), view, 128))
+    np.testing.assert_array_equal(np.sort(uv[ok], 0)[[0, -1]], [[3, 3], [4, 4]])
+    assert int(ok.sum()) == 4 and np.all(np.isfinite(pts))
 
 
 def test_rotation_grid_is_orthonormal_and_covers_so3():
@@ -141,57 +179,58 @@ def test_rotation_grid_is_orthonormal_and_covers_so3():
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-5)
     # every random rotation has a grid rotation within ~25° (512 points on SO(3))
     Q = Rotation.random(200, random_state=0).as_matrix()
-    d = np.rad2deg(np.asarray(rotation_error(jnp.asarray(Q[:, None], jnp.float32),
-                                             jnp.asarray(R[None], jnp.float32))))
+    d = _angle_deg(Q[:, None].astype(np.float32), R[None])
     assert d.min(1).max() < 30.0
 
 
-def _correspondences(p, n_true, n_wrong, seed=0):
+def _correspondences(p, points, n_true, n_wrong):
     """Query/ref 3-D correspondences: ``n_true`` consistent with the true pose and a larger
-    consistent set with the 180°-flipped pose (a wrong consensus, as repeated texture gives)."""
-    rng = np.random.default_rng(seed)
-    vq, _ = _views(p)
-    pts, ok, _ = object_points(jax.random.PRNGKey(seed), vq, n_true + n_wrong)
-    pts = np.asarray(pts)[np.asarray(ok)]
+    consistent set with the 180°-flipped pose (a wrong consensus, as repeated texture gives).
+    The query points are the first of ``points`` (the pair's: ``object_points`` ranks the
+    mask's pixels by one random draw per key, so its first ``n`` points are those it samples
+    for ``num=n``)."""
+    rng = np.random.default_rng(0)
+    pts, ok = points
+    pts = pts[:n_true + n_wrong][ok[:n_true + n_wrong]]
     T_true, T_flip, _ = _wrong_hypotheses(p)
-    dst = np.concatenate([np.asarray(transform_points(T_true, pts[:n_true])),
-                          np.asarray(transform_points(T_flip, pts[n_true:]))])
+    move = lambda T, x: x @ T[:3, :3].T + T[:3, 3]                       # noqa: E731
+    dst = np.concatenate([move(T_true, pts[:n_true]), move(T_flip, pts[n_true:])])
     dst = dst + rng.normal(0, 5e-4, dst.shape)
     return pts.astype(np.float32), dst.astype(np.float32)
 
 
-def test_verified_ransac_beats_a_wrong_consensus(pair):
-    src, dst, valid = _padded(*_correspondences(pair, 12, 40))
+def test_verified_ransac_beats_a_wrong_consensus(pair, points):
+    src, dst, valid = _padded(*_correspondences(pair, points, 12, 40))
     cfg = pose.RansacConfig(min_inliers=3, min_inlier_fraction=0.0, top_k=16)
     key = jax.random.PRNGKey(0)
     plain = pose.solve_pose(key, src, dst, valid, cfg=cfg)
     vq, vr = _views(pair)
-    checked = _verified_ransac(jax.random.PRNGKey(1), key, src, dst, valid, vq, vr, cfg,
-                               VerifyConfig())
-    gt = jnp.asarray(pair.T_q2r)
-    assert float(jnp.rad2deg(rotation_error(plain.T, gt))) > 90      # matches alone: wrong
+    checked, *_ = _verified_ransac(jax.random.PRNGKey(1), key, src, dst, valid, vq, vr, cfg,
+                                   VerifyConfig())
+    gt = pair.T_q2r
+    assert _angle_deg(plain.T, gt) > 90                                  # matches alone: wrong
     assert bool(checked.valid) and int(checked.status) == status.OK
-    assert float(jnp.rad2deg(rotation_error(checked.T, gt))) < 2.0
+    assert _angle_deg(checked.T, gt) < 2.0
     assert 0.2 < float(checked.confidence) <= 1.0
 
 
-def test_verification_rejects_when_no_hypothesis_fits(pair):
+def test_verification_rejects_when_no_hypothesis_fits(pair, points):
     """Only the flipped consensus and no geometric hypotheses: the verifier must reject it,
     with its own status. With the geometric hypotheses (the default) the two views alone
     give the true pose, accepted without match support (``strong_score``), never the
     flipped consensus."""
-    src, dst, valid = _padded(*_correspondences(pair, 0, 60))
+    src, dst, valid = _padded(*_correspondences(pair, points, 0, 60))
     cfg = pose.RansacConfig(min_inliers=3, min_inlier_fraction=0.0, top_k=16)
     vq, vr = _views(pair)
-    res = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(0), src, dst, valid, vq, vr,
-                           cfg, VerifyConfig(geometric=0))
+    res, *_ = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(0), src, dst, valid,
+                               vq, vr, cfg, VerifyConfig(geometric=0))
     assert not bool(res.valid) and int(res.status) == status.REJECTED_BY_VERIFICATION
     np.testing.assert_array_equal(np.asarray(res.T), np.eye(4, dtype=np.float32))
     assert float(res.confidence) == 0.0
-    res = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(0), src, dst, valid, vq, vr,
-                           cfg, VerifyConfig())
+    res, *_ = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(0), src, dst, valid,
+                               vq, vr, cfg, VerifyConfig())
     assert bool(res.valid) and int(res.status) == status.OK
-    assert float(jnp.rad2deg(rotation_error(res.T, jnp.asarray(pair.T_q2r)))) < 10.0
+    assert _angle_deg(res.T, pair.T_q2r) < 10.0
     assert float(res.confidence) >= VerifyConfig().strong_score
     assert int(res.num_inliers) < cfg.min_inliers        # no support from the flipped matches
 
@@ -204,42 +243,41 @@ def test_geometric_hypotheses_and_icp_recover_a_pose_without_matches(pair):
     cfg = VerifyConfig(geometric=1024, geometric_keep=32, geometric_icp_iters=10,
                        perturb_top=0)
     src = np.zeros((16, 3), np.float32)
-    none = jnp.zeros(16, bool)
-    hyp, conf = _hypotheses(jax.random.PRNGKey(1), vq, vr, cfg)
-    res = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(0), src, src, none, vq, vr,
-                           pose.RansacConfig(), cfg)
+    none = np.zeros(16, bool)
+    res, hyp, conf = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(0), src, src,
+                                      none, vq, vr, pose.RansacConfig(), cfg)
     assert hyp.shape == (32, 4, 4)
-    gt = jnp.asarray(pair.T_q2r)
-    err = np.rad2deg(np.asarray(rotation_error(hyp, gt)))
+    gt = pair.T_q2r
+    err = _angle_deg(hyp, gt)
     conf = np.asarray(conf)
     assert err[np.argmax(conf)] < 10.0                  # the best-scored one is the pose
     assert conf[err > 30].max() < 0.5 * conf.max()
     assert np.all(np.isfinite(np.asarray(res.T)))
     if conf.max() >= cfg.strong_score:
-        assert bool(res.valid) and float(rotation_error(res.T, gt)) < np.deg2rad(10.0)
+        assert bool(res.valid) and _angle_deg(res.T, gt) < 10.0
     else:                                               # too weak to stand without matches
         assert not bool(res.valid) and int(res.status) == status.TOO_FEW_MATCHES
     strong = VerifyConfig(geometric=1024, geometric_keep=32, min_score=0.5 * conf.max(),
                           strong_score=0.9 * conf.max(), perturb_top=0)
-    res = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(0), src, src, none, vq, vr,
-                           pose.RansacConfig(), strong)
+    res, *_ = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(0), src, src, none,
+                               vq, vr, pose.RansacConfig(), strong)
     assert bool(res.valid) and int(res.status) == status.OK
-    assert float(jnp.rad2deg(rotation_error(res.T, gt))) < 10.0
+    assert _angle_deg(res.T, gt) < 10.0
 
 
-def test_verified_ransac_one_trace_and_never_nan(pair):
+def test_verified_ransac_one_trace_and_never_nan(pair, points):
     """The default dense check (geometric hypotheses and local search on) inside RANSAC: NaN
     points and a NaN query depth map give a finite, invalid result from the same compiled
     program (the one of test_verified_ransac_beats_a_wrong_consensus, when run first)."""
     vq, vr = _views(pair)
     cfg = pose.RansacConfig(min_inliers=3, min_inlier_fraction=0.0, top_k=16)
-    src, dst, valid = _padded(*_correspondences(pair, 20, 10))
-    a = _verified_ransac(jax.random.PRNGKey(0), jax.random.PRNGKey(0), src, dst, valid, vq, vr,
-                         cfg, VerifyConfig())
+    src, dst, valid = _padded(*_correspondences(pair, points, 20, 10))
+    a, *_ = _verified_ransac(jax.random.PRNGKey(0), jax.random.PRNGKey(0), src, dst, valid, vq,
+                             vr, cfg, VerifyConfig())
     n = _verified_ransac_jit._cache_size()
-    nan_q = View(jnp.full_like(vq.depth, jnp.nan), vq.mask, vq.K, vq.gray)
-    b = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(1), src * np.nan, dst, valid,
-                         nan_q, vr, cfg, VerifyConfig())
+    nan_q = View(np.full_like(vq.depth, np.nan), vq.mask, vq.K, vq.gray)
+    b, *_ = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(1), src * np.nan, dst,
+                             valid, nan_q, vr, cfg, VerifyConfig())
     assert _verified_ransac_jit._cache_size() == n
     for r in (a, b):
         assert np.all(np.isfinite(np.asarray(r.T))) and np.isfinite(float(r.confidence))
@@ -272,34 +310,46 @@ def test_verify_config_rejects_bad_local_search(kw):
     VerifyConfig(perturb_top=0, perturb_angles=())          # off: no angles needed
 
 
+# The local search's stages, in one program for their three tests (each reads its part; the
+# thresholds are values): the candidate T [1, 4, 4] perturbed (each copy re-aligned by ICP)
+# and climbed (the pattern search), the confidences of T and of both results, and the
+# climbed poses' check of the pair's three poses of _wrong_hypotheses.
+@partial(jax.jit, static_argnames=("cfg",))
+def _local_search_jit(vq, vr, T, Ts, th, cfg):
+    ver = make_verifier(jax.random.PRNGKey(0), vq, vr, cfg, th)
+    Tp, Tc = ver.perturb(T), ver.climb(T)
+    conf = lambda T: ver.score(T, jnp.zeros(T.shape[0]))[1]              # noqa: E731
+    return dict(perturbed=Tp, climbed=Tc, conf=conf(T), conf_perturbed=conf(Tp),
+                conf_climbed=conf(Tc), check=ver.climb_check(Ts))
+
+
+def _local_search(pair, T, cfg=VerifyConfig(geometric=0)):
+    program, th = split_thresholds(cfg)
+    out = _local_search_jit(*_views(pair), T, _wrong_hypotheses(pair), th, program)
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
 def test_local_search_recovers_a_pose_turned_off_by_twelve_degrees(pair):
     """A candidate 12° off (ICP from a grid rotation stops in such a basin): among its
     perturbed, ICP-re-aligned copies the best-scored one is closer to the truth and scores
     higher than the candidate itself."""
     vq, vr = _views(pair)
-    cfg = VerifyConfig(geometric=0)
-
-    @jax.jit
-    def perturbed_and_scores(vq, vr, T_off):
-        ver = make_verifier(jax.random.PRNGKey(0), vq, vr, cfg)
-        Tp = ver.perturb(T_off)
-        return Tp, ver.score(T_off, jnp.zeros(1))[1], ver.score(Tp, jnp.zeros(Tp.shape[0]))[1]
-
-    ver = make_verifier(jax.random.PRNGKey(0), vq, vr, cfg)
+    ver = _built(vq, vr, VerifyConfig(geometric=0))
     assert ver.perturb is not None and ver.perturb_top == VerifyConfig().perturb_top
     T = np.asarray(pair.T_q2r, np.float64)
     c = (T[:3, :3] @ pair.query.T_m2c[:3, 3] + T[:3, 3])     # object centre, reference camera
     off = np.eye(4)
     off[:3, :3] = Rotation.from_rotvec(np.deg2rad(12.0) * np.array([0.0, 0.6, 0.8])).as_matrix()
     off[:3, 3] = c - off[:3, :3] @ c
-    T_off = jnp.asarray((off @ T)[None], jnp.float32)
-    gt = jnp.asarray(pair.T_q2r)
-    Tp, c0, cp = perturbed_and_scores(vq, vr, T_off)
+    T_off = (off @ T)[None].astype(np.float32)
+    gt = pair.T_q2r
+    out = _local_search(pair, T_off)
+    Tp, c0, cp = out["perturbed"], out["conf"], out["conf_perturbed"]
     assert Tp.shape == (6 * len(VerifyConfig().perturb_angles), 4, 4)
-    assert np.all(np.isfinite(np.asarray(Tp)))
-    best = int(np.argmax(np.asarray(cp)))
-    e0 = float(jnp.rad2deg(rotation_error(T_off[0], gt)))
-    eb = float(jnp.rad2deg(rotation_error(Tp[best], gt)))
+    assert np.all(np.isfinite(Tp))
+    best = int(np.argmax(cp))
+    e0 = _angle_deg(T_off[0], gt)
+    eb = _angle_deg(Tp[best], gt)
     assert e0 == pytest.approx(12.0, abs=0.1)
     assert eb < 6.0 and float(cp[best]) > float(c0[0])
 
@@ -309,32 +359,26 @@ def test_pattern_search_climbs_to_the_pose_from_eight_degrees_off(pair):
     score (on its own sample of points) to within 2.5° of the truth and half the offset,
     scoring higher."""
     vq, vr = _views(pair)
-    cfg = VerifyConfig(geometric=0, perturb_top=0, climb_rounds=10)
-
-    @jax.jit
-    def climbed_and_scores(vq, vr, T_off):
-        ver = make_verifier(jax.random.PRNGKey(0), vq, vr, cfg)
-        Tc = ver.climb(T_off)
-        return Tc, ver.score(T_off, jnp.zeros(1))[1], ver.score(Tc, jnp.zeros(1))[1]
-
-    ver = make_verifier(jax.random.PRNGKey(0), vq, vr, cfg)
+    cfg = VerifyConfig(geometric=0, climb_rounds=10)
+    ver = _built(vq, vr, cfg)
     assert ver.climb_top == cfg.climb_top and callable(ver.climb_check)
-    assert make_verifier(jax.random.PRNGKey(0), vq, vr, VerifyConfig(climb_rounds=0)).climb is None
+    assert _built(vq, vr, VerifyConfig(climb_rounds=0)).climb is None
     T = np.asarray(pair.T_q2r, np.float64)
     c = (T[:3, :3] @ pair.query.T_m2c[:3, 3] + T[:3, 3])     # object centre, reference camera
     off = np.eye(4)
     off[:3, :3] = Rotation.from_rotvec(np.deg2rad(8.0) * np.array([0.8, 0.0, 0.6])).as_matrix()
     off[:3, 3] = c - off[:3, :3] @ c + np.array([0.01, 0.0, 0.0])
-    T_off = jnp.asarray((off @ T)[None], jnp.float32)
-    gt = jnp.asarray(pair.T_q2r)
-    Tc, c0, cc = climbed_and_scores(vq, vr, T_off)
-    assert Tc.shape == (1, 4, 4) and np.all(np.isfinite(np.asarray(Tc)))
-    assert float(jnp.rad2deg(rotation_error(T_off[0], gt))) == pytest.approx(8.0, abs=0.1)
-    assert float(jnp.rad2deg(rotation_error(Tc[0], gt))) < 2.5
-    cq = jnp.asarray(pair.query.T_m2c[:3, 3], jnp.float32)  # object centre, query camera
+    T_off = (off @ T)[None].astype(np.float32)
+    gt = pair.T_q2r
+    out = _local_search(pair, T_off, cfg)
+    Tc, c0, cc = out["climbed"], out["conf"], out["conf_climbed"]
+    assert Tc.shape == (1, 4, 4) and np.all(np.isfinite(Tc))
+    assert _angle_deg(T_off[0], gt) == pytest.approx(8.0, abs=0.1)
+    assert _angle_deg(Tc[0], gt) < 2.5
+    cq = pair.query.T_m2c[:3, 3]                             # object centre, query camera
     moved = lambda T: T[:3, :3] @ cq + T[:3, 3]                      # noqa: E731
-    e_start = float(jnp.linalg.norm(moved(T_off[0]) - moved(gt)))
-    e_end = float(jnp.linalg.norm(moved(Tc[0]) - moved(gt)))
+    e_start = float(np.linalg.norm(moved(T_off[0]) - moved(gt)))
+    e_end = float(np.linalg.norm(moved(Tc[0]) - moved(gt)))
     print(f"object centre off by {e_start * 1000:.1f} mm -> {e_end * 1000:.1f} mm")
     assert e_start == pytest.approx(0.01, abs=1e-4) and e_end < 0.5 * e_start
     assert float(cc[0]) > float(c0[0])
@@ -345,24 +389,18 @@ def test_climbed_poses_are_accepted_by_a_fresh_sample(pair):
     true pose does, the 180°-flipped and the mirrored ones do not, and the thresholds are
     what decides (at 1 nothing passes)."""
     vq, vr = _views(pair)
-    Ts = jnp.asarray(_wrong_hypotheses(pair))
 
-    @partial(jax.jit, static_argnames=("cfg",))
-    def checks_jit(vq, vr, Ts, th, cfg):
-        return make_verifier(jax.random.PRNGKey(0), vq, vr, cfg, th).climb_check(Ts)
+    def checks(cfg):                            # of the true, flipped and mirrored poses
+        return _local_search(pair, pair.T_q2r[None], cfg)["check"]
 
-    def checks(vq, vr, Ts, cfg):
-        program, th = split_thresholds(cfg)
-        return checks_jit(vq, vr, Ts, th, program)
-
-    cfg = VerifyConfig(geometric=0, perturb_top=0)
+    cfg = VerifyConfig(geometric=0)
     assert cfg.check_points > cfg.num_points
-    assert np.asarray(checks(vq, vr, Ts, cfg)).tolist() == [True, False, False]
-    strict = VerifyConfig(geometric=0, perturb_top=0, climb_score=1.0)
-    assert not np.asarray(checks(vq, vr, Ts, strict)).any()
-    assert checks_jit._cache_size() == 1                # a threshold is a value, not a program
-    assert make_verifier(jax.random.PRNGKey(0), vq, vr, VerifyConfig(climb_rounds=0)
-                         ).climb_check is None
+    assert checks(cfg).tolist() == [True, False, False]
+    n = _local_search_jit._cache_size()
+    strict = VerifyConfig(geometric=0, climb_score=1.0)
+    assert not checks(strict).any()
+    assert _local_search_jit._cache_size() == n        # a threshold is a value, not a program
+    assert _built(vq, vr, VerifyConfig(climb_rounds=0)).climb_check is None
 
 
 @pytest.mark.parametrize("kw, name", [(dict(climb_top=-1), "climb_top"),
@@ -394,22 +432,18 @@ def test_pushed_centres_find_the_pose_at_a_large_viewpoint_gap():
     best-scored hypothesis is the pose and strong enough to stand without matches."""
     p = make_pair("mug", axis="x", angle_deg=75, hw=HW, distance=0.3, seed=0)
     vq, vr = _views(p)
-    gt = jnp.asarray(p.T_q2r)
-
-    def hypotheses(cfg):
-        hyp, conf = _hypotheses(jax.random.PRNGKey(1), vq, vr, cfg)
-        return np.rad2deg(np.asarray(rotation_error(hyp, gt))), np.asarray(conf)
-
-    err_old, _ = hypotheses(VerifyConfig(center_push=0.0, coarse_icp_iters=3,
-                                         coarse_icp_dist=10.0, perturb_top=0))
-    assert err_old.min() > 45.0
-    cfg = VerifyConfig(perturb_top=0)
-    err, conf = hypotheses(cfg)
-    assert err[np.argmax(conf)] < 10.0 and conf.max() >= VerifyConfig().strong_score
+    gt = p.T_q2r
+    hyp_old = _hypotheses(jax.random.PRNGKey(1), vq, vr,
+                          VerifyConfig(center_push=0.0, coarse_icp_iters=3, coarse_icp_dist=10.0,
+                                       perturb_top=0))
+    assert _angle_deg(hyp_old, gt).min() > 45.0
     src = np.zeros((16, 3), np.float32)
-    res = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(0), src, src,
-                           jnp.zeros(16, bool), vq, vr, pose.RansacConfig(), cfg)
-    assert bool(res.valid) and float(jnp.rad2deg(rotation_error(res.T, gt))) < 10.0
+    res, hyp, conf = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(0), src, src,
+                                      np.zeros(16, bool), vq, vr, pose.RansacConfig(),
+                                      VerifyConfig(perturb_top=0))
+    err, conf = _angle_deg(hyp, gt), np.asarray(conf)
+    assert err[np.argmax(conf)] < 10.0 and conf.max() >= VerifyConfig().strong_score
+    assert bool(res.valid) and _angle_deg(res.T, gt) < 10.0
 
 
 @pytest.mark.parametrize("kw", [dict(visible_score=0.0), dict(visible_score=1.5),
@@ -428,14 +462,20 @@ def test_visible_point_test_accepts_a_right_pose_at_a_large_gap():
     above this pose's (0.34) turns the test off for it."""
     p = make_pair("box", axis="x", angle_deg=125, hw=HW, distance=0.3, seed=0)
     vq, vr = _views(p)
-    Ts = jnp.asarray(_wrong_hypotheses(p)[:2])
+    # the mirrored pose is scored too, as in the other tests (one program for the three), but
+    # not checked
+    Ts = _wrong_hypotheses(p)
     key = jax.random.PRNGKey(0)
-    _, conf, accept, strong = map(np.asarray, _scores(key, vq, vr, Ts, VerifyConfig()))
+
+    def scores(cfg):
+        return [np.asarray(a)[:2] for a in _scores(key, vq, vr, Ts, cfg)]
+
+    _, conf, accept, strong = scores(VerifyConfig())
     assert VerifyConfig().min_score <= conf[0] < VerifyConfig().strong_score
     assert accept[0] and strong[0] and not strong[1]
-    _, _, _, s_off = _scores(key, vq, vr, Ts, VerifyConfig(visible_score=None))
-    _, _, _, s_floor = _scores(key, vq, vr, Ts, VerifyConfig(min_visible=0.5))
-    assert not np.asarray(s_off).any() and not np.asarray(s_floor).any()
+    _, _, _, s_off = scores(VerifyConfig(visible_score=None))
+    _, _, _, s_floor = scores(VerifyConfig(min_visible=0.5))
+    assert not s_off.any() and not s_floor.any()
 
 
 def test_thresholds_as_values_give_the_results_of_thresholds_in_the_program(pair):
@@ -443,7 +483,7 @@ def test_thresholds_as_values_give_the_results_of_thresholds_in_the_program(pair
     float32 arguments give bit-identical scores and decisions to a program with them as
     constants; one program serves every setting; bad threshold dicts are errors."""
     vq, vr = _views(pair)
-    Ts = jnp.asarray(_wrong_hypotheses(pair))
+    Ts = _wrong_hypotheses(pair)
     key = jax.random.PRNGKey(0)
     cfg = VerifyConfig(geometric=0, perturb_top=0, climb_rounds=0, min_score=0.2,
                        strong_score=0.3, min_visible=0.4)
@@ -465,3 +505,25 @@ def test_thresholds_as_values_give_the_results_of_thresholds_in_the_program(pair
         make_verifier(key, vq, vr, program, {**th, "min_scor": np.float32(0.1)})
     with pytest.raises(ValueError, match="'visible_score' must be given exactly when"):
         make_verifier(key, vq, vr, off, th)
+
+
+def test_nearest_neighbours_equal_a_float64_brute_force():
+    """``_nearest`` (ICP's data association) against NumPy's float64 brute force: the same
+    index for every point (random clouds have no near-ties), the squared distance to float32
+    rounding, never a masked-out point, the first index on exact ties, (0, inf) with none."""
+    rng = np.random.default_rng(5)
+    p = rng.normal(size=(3, 40, 3)).astype(np.float32) * 0.05
+    dst = rng.normal(size=(37, 3)).astype(np.float32) * 0.05           # N not a multiple of 8
+    ok = rng.random(37) > 0.3
+    dst[5] = dst[2]                                                   # an exact duplicate
+    ok[[2, 5]] = True
+    p[0, 0] = dst[2]
+    near = jax.jit(_nearest)
+    idx, d2 = (np.asarray(a) for a in near(p, dst, ok))
+    ref = np.sum((p[..., None, :].astype(np.float64) - dst[None, None]) ** 2, -1)
+    ref[..., ~ok] = np.inf
+    np.testing.assert_array_equal(idx, np.argmin(ref, -1))
+    np.testing.assert_allclose(d2, ref.min(-1), rtol=1e-4, atol=1e-7)
+    assert ok[idx].all() and idx[0, 0] == 2
+    idx, d2 = (np.asarray(a) for a in near(p, dst, np.zeros(37, bool)))
+    assert (idx == 0).all() and np.isinf(d2).all()

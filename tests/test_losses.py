@@ -4,7 +4,6 @@ transcriptions of every formula and x64 gradient checks."""
 from __future__ import annotations
 
 import collections
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -18,6 +17,8 @@ from singref6d_jax import losses as L
 jax.config.update("jax_default_matmul_precision", "highest")
 
 SETTINGS = settings(max_examples=12, deadline=None, derandomize=True)
+# An eager op compiles once per shape (tens of ms each, hundreds of ops in the losses), so
+# the fixed cases below use these shapes too wherever their geometry allows.
 SHAPES = [(1, 6, 7), (2, 8, 5)]
 
 # ------------------------------------------------------------------ jitted, trace-counted
@@ -32,11 +33,6 @@ def _counted_jit(name, fn):
     return jax.jit(traced)
 
 
-def _as_fn(name, fn):
-    """(eager, jitted) versions of a loss taking positional arrays."""
-    return fn, _counted_jit(name, fn)
-
-
 CFG = L.DepthLossConfig()
 LOSSES = {
     "ssi": lambda p, g, v, img, K: L.ssi_loss(p, g, v),
@@ -48,16 +44,19 @@ LOSSES = {
     "norm": lambda p, g, v, img, K: L.normal_loss(p, g, v, K, lam=1.0),
     "total": lambda p, g, v, img, K: L.total_depth_loss(p, g, v, None, img, K, CFG)[0],
 }
-FNS = {name: _as_fn(name, f) for name, f in LOSSES.items()}
+# The jitted losses are one program (one compile per shape instead of eight, in which XLA
+# shares what the total has in common with the others); its gradients another.
+ALL_JIT = _counted_jit("all", lambda *a: {name: f(*a) for name, f in LOSSES.items()})
+GRAD_JIT = _counted_jit("grad", lambda *a: {name: jax.grad(f)(*a)
+                                            for name, f in LOSSES.items()})
 
 
 def _both(name, *args):
     """Evaluate eagerly and jitted; check they agree and that the jit traced once."""
-    eager, jitted = FNS[name]
-    a = float(eager(*args))
-    b = float(jitted(*args))
-    key = (name, tuple(np.shape(x) for x in args))
-    assert TRACES[key] == 1, f"{name} traced {TRACES[key]} times for shapes {key[1]}"
+    a = float(LOSSES[name](*args))
+    b = float(ALL_JIT(*args)[name])
+    key = ("all", tuple(np.shape(x) for x in args))
+    assert TRACES[key] == 1, f"traced {TRACES[key]} times for shapes {key[1]}"
     np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-6)
     return a
 
@@ -309,11 +308,7 @@ def test_berhu_continuous_at_c(c, rel):
 
 
 def _grad_all(name, args):
-    eager, _ = FNS[name]
-    return np.asarray(jax.grad(lambda p: eager(p, *args[1:]))(jnp.asarray(args[0])))
-
-
-GRAD_JIT = {name: _counted_jit("grad_" + name, jax.grad(f)) for name, f in LOSSES.items()}
+    return np.asarray(jax.grad(lambda p: LOSSES[name](p, *args[1:]))(jnp.asarray(args[0])))
 
 
 def _degenerate(c):
@@ -327,38 +322,44 @@ def _degenerate(c):
     return ((g, v), (pred_bad, v), (c["pred"], empty), (pred_bad, empty))
 
 
+# the gradient tests and test_constant_prediction_is_finite share one shape (batch 2)
 @settings(max_examples=3, deadline=None, derandomize=True)
-@given(cases(shapes=SHAPES[:1]))
+@given(cases(shapes=SHAPES[1:]))
 def test_gradients_finite_at_zero_error_masked_pixels_and_empty_masks(c):
     """Jitted gradients (traced once per shape) on hypothesis' problems; the eager ones are
     the next test's, on a fixed problem (op-by-op gradients cost seconds each)."""
-    for name in LOSSES:
-        for pred, valid in _degenerate(c):
-            args = (pred, c["gt"], valid, c["image"], c["K"])
+    for pred, valid in _degenerate(c):
+        args = (pred, c["gt"], valid, c["image"], c["K"])
+        grads = GRAD_JIT(*args)
+        assert TRACES[("grad", tuple(np.shape(a) for a in args))] == 1
+        for name in LOSSES:
             val = _both(name, *args)
             assert np.isfinite(val), name
-            gr = np.asarray(GRAD_JIT[name](*args))
-            key = ("grad_" + name, tuple(np.shape(a) for a in args))
-            assert TRACES[key] == 1
+            gr = np.asarray(grads[name])
             assert np.all(np.isfinite(gr)), name
             assert np.all(gr[~valid] == 0), name  # masked pixels get no gradient
             if not valid.any():
                 assert val == 0.0, name
-        # non-degenerate: a noisy prediction does produce a gradient on valid pixels
-        assert np.abs(np.asarray(GRAD_JIT[name](*_args(c)))).max() > 0, name
+    # non-degenerate: a noisy prediction does produce a gradient on valid pixels
+    grads = GRAD_JIT(*_args(c))
+    for name in LOSSES:
+        assert np.abs(np.asarray(grads[name])).max() > 0, name
 
 
 def test_eager_gradients_equal_jitted_at_masked_pixels_and_empty_masks():
     """Op-by-op (eager) gradients on a fixed problem: finite, zero at masked pixels, and
     equal to the jitted ones."""
-    c = _case(SHAPES[0], seed=11)
-    for name in LOSSES:
-        for pred, valid in _degenerate(c):
-            args = (pred, c["gt"], valid, c["image"], c["K"])
-            eager, jitted = _grad_all(name, args), np.asarray(GRAD_JIT[name](*args))
+    c = _case(SHAPES[1], seed=11)
+    for pred, valid in _degenerate(c):
+        args = (pred, c["gt"], valid, c["image"], c["K"])
+        grads = GRAD_JIT(*args)
+        for name in LOSSES:
+            eager = _grad_all(name, args)
             assert np.all(np.isfinite(eager)), name
             assert np.all(eager[~valid] == 0), name
-            np.testing.assert_allclose(eager, jitted, rtol=2e-4, atol=1e-6, err_msg=name)
+            np.testing.assert_allclose(eager, np.asarray(grads[name]), rtol=2e-4, atol=1e-6,
+                                       err_msg=name)
+    for name in LOSSES:
         assert np.abs(_grad_all(name, _args(c))).max() > 0, name
 
 
@@ -369,7 +370,12 @@ X64_FNS = {
     "edge": lambda x, g, v, img, K: L.edge_loss(x, g, v, img),
     "norm": lambda x, g, v, img, K: L.normal_loss(x, g, v, K),
 }
-X64_JIT = {name: jax.jit(f) for name, f in X64_FNS.items()}
+# one program for the five and BerHu (check_grads' jvp and linearization of it are then
+# traced and compiled once, not per loss)
+X64_JIT = jax.jit(lambda x, g, v, img, K: dict(
+    {name: f(x, g, v, img, K) for name, f in X64_FNS.items()}, berhu=L.berhu_loss(x, g, v)))
+# jitted: op by op, the second-order check compiles 66 tiny float64 programs (jitted: 13)
+BERHU_X64 = jax.jit(lambda x: L.berhu_pointwise(x, 0.5))
 
 
 @settings(max_examples=2, deadline=None, derandomize=True)
@@ -380,17 +386,21 @@ def test_x64_gradient_checks(c):
         g = jnp.asarray(c["gt"], jnp.float64)
         v, img = c["valid"], jnp.asarray(c["image"], jnp.float64)
         K = jnp.asarray(c["K"], jnp.float64)
-        for name, jf in X64_JIT.items():
-            f = functools.partial(jf, g=g, v=v, img=img, K=K)
+
+        def loss(name):
+            return lambda x: X64_JIT(x, g, v, img, K)[name]
+
+        for name in X64_FNS:
+            f = loss(name)
             assert f(p).dtype == jnp.float64, name
             check_grads(f, (p,), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5,
                         rtol=1e-5)
         # BerHu pointwise with a fixed threshold (away from the kink at |e| = c)
         e = jnp.asarray(c["rng"].uniform(-2, 2, (20,)), jnp.float64)
-        check_grads(lambda x: L.berhu_pointwise(x, 0.5), (e,), order=2, eps=1e-6)
+        check_grads(BERHU_X64, (e,), order=2, eps=1e-6)
         # BerHu loss: c is a stop-gradient statistic, so its gradient is the pointwise
         # derivative at fixed c, averaged over the valid pixels
-        gr = np.asarray(jax.grad(lambda x: L.berhu_loss(x, g, v))(p))
+        gr = np.asarray(jax.grad(loss("berhu"))(p))
         e_np = np.asarray(g) - np.asarray(p)
         ref = np.zeros_like(e_np)
         n = v.sum()
@@ -406,7 +416,7 @@ def test_x64_gradient_checks(c):
 
 def test_ssi_scale_shift_recovered():
     rng = np.random.default_rng(0)
-    g = rng.uniform(1, 3, (2, 5, 6)).astype(np.float32)
+    g = rng.uniform(1, 3, SHAPES[1]).astype(np.float32)
     v = np.ones(g.shape, bool)
     p = (g - 0.7) / 2.5  # gt = 2.5 * p + 0.7
     s, t = L.ssi_align(p, g, v)
@@ -415,7 +425,7 @@ def test_ssi_scale_shift_recovered():
 
 
 def test_constant_prediction_is_finite():
-    g = np.linspace(1, 2, 2 * 6 * 7, dtype=np.float32).reshape(2, 6, 7)
+    g = np.linspace(1, 2, np.prod(SHAPES[1]), dtype=np.float32).reshape(SHAPES[1])
     p = np.full_like(g, 1.3)
     v = np.ones(g.shape, bool)
     s, t = L.ssi_align(p, g, v)
@@ -460,7 +470,7 @@ def test_total_uses_object_mask_for_local_terms():
 
 def test_uint8_image_matches_float_image():
     rng = np.random.default_rng(2)
-    shape = (2, 5, 6)
+    shape = SHAPES[1]
     g = rng.uniform(1, 2, shape).astype(np.float32)
     p = g + rng.normal(0, 0.1, shape).astype(np.float32)
     v = np.ones(shape, bool)
@@ -477,18 +487,18 @@ def test_uint8_image_matches_float_image():
 
 
 @pytest.mark.parametrize("bad, arg", [
-    (dict(gt=np.ones((2, 5, 5), np.float32)), "gt"),
-    (dict(valid=np.ones((2, 5, 6), bool)), "valid"),
-    (dict(pred=np.ones((6, 5), np.float32)), "pred"),
+    (dict(gt=np.ones((2, 7, 5), np.float32)), "gt"),
+    (dict(valid=np.ones((2, 7, 6), bool)), "valid"),
+    (dict(pred=np.ones((8, 5), np.float32)), "pred"),
     (dict(K=np.eye(4, dtype=np.float32)), "K"),
     (dict(K=np.ones((3, 3, 3), np.float32)), "K"),
-    (dict(image=np.ones((2, 6, 4, 3), np.float32)), "image"),
-    (dict(obj_mask=np.ones((2, 6), bool)), "obj_mask"),
+    (dict(image=np.ones((2, 8, 4, 3), np.float32)), "image"),
+    (dict(obj_mask=np.ones((2, 8), bool)), "obj_mask"),
 ])
 def test_bad_input_names_the_argument(bad, arg):
-    kw = dict(pred=np.ones((2, 6, 5), np.float32), gt=np.ones((2, 6, 5), np.float32),
-              valid=np.ones((2, 6, 5), bool), obj_mask=None,
-              image=np.ones((2, 6, 5, 3), np.float32),
+    kw = dict(pred=np.ones(SHAPES[1], np.float32), gt=np.ones(SHAPES[1], np.float32),
+              valid=np.ones(SHAPES[1], bool), obj_mask=None,
+              image=np.ones(SHAPES[1] + (3,), np.float32),
               K=np.eye(3, dtype=np.float32))
     kw.update(bad)
     with pytest.raises(ValueError, match=arg):
@@ -561,7 +571,9 @@ def zero_cases(draw):
     return c
 
 
-NORM_JIT = {lam: jax.jit(functools.partial(L.normal_loss, lam=lam)) for lam in (0.0, 1.0)}
+# both weights in one program (lam only changes the weight): half the compiles
+NORM_JIT = jax.jit(lambda p, g, v, K: [L.normal_loss(p, g, v, K, lam=lam)
+                                        for lam in (0.0, 1.0)])
 
 
 @settings(max_examples=25, deadline=None, derandomize=True)
@@ -576,10 +588,9 @@ def test_normal_loss_scale_invariance_under_jit(c, log10_k, x64):
     dt = np.float64 if x64 else np.float32
     p, g, v, K = (c["pred"].astype(dt), c["gt"].astype(dt), c["valid"], c["K"].astype(dt))
     with jax.enable_x64(x64):
-        base0 = float(NORM_JIT[0.0](p, g, v, K))
-        both = float(NORM_JIT[0.0]((k * p).astype(dt), (k * g).astype(dt), v, K))
-        base1 = float(NORM_JIT[1.0](p, g, v, K))
-        pred_only = float(NORM_JIT[1.0]((k * p).astype(dt), g, v, K))
+        base0, base1 = map(float, NORM_JIT(p, g, v, K))
+        both = float(NORM_JIT((k * p).astype(dt), (k * g).astype(dt), v, K)[0])
+        pred_only = float(NORM_JIT((k * p).astype(dt), g, v, K)[1])
     tol = dict(rtol=1e-4, atol=1e-6) if dt == np.float32 else dict(rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(both, base0, **tol)
     np.testing.assert_allclose(pred_only, base1, **tol)
@@ -653,19 +664,25 @@ def test_edge_loss_supervises_the_silhouette_step():
     assert float(v0) == 0.0 and np.all(np.asarray(g0) == 0.0)
 
 
+@jax.jit
+def _edge_sites_parts(p, g, v, obj, img, K):
+    """total_depth_loss's parts with the default and the interior edge sites, with the
+    object mask and without: one program (op by op, ~120 compiles at this shape)."""
+    interior = (L.DepthLossConfig(edge_sites="interior"),)
+    return [L.total_depth_loss(p, g, v, o, img, K, *cfg)[1]
+            for o in (obj, None) for cfg in ((), interior)]
+
+
 def test_total_loss_edge_sites_switch():
     p, g, v, obj, img = _silhouette_case()
     K = np.array([[10.0, 0, 4.5], [0, 10.0, 4], [0, 0, 1]], np.float32)
-    _, sil = L.total_depth_loss(p, g, v, obj, img, K)                     # default
-    _, inn = L.total_depth_loss(p, g, v, obj, img, K, L.DepthLossConfig(edge_sites="interior"))
+    sil, inn, a, b = _edge_sites_parts(p, g, v, obj, img, K)   # sil: the default
     assert L.DepthLossConfig().edge_sites == "silhouette"
     np.testing.assert_allclose(float(sil["edge"]), np_edge_sites(p, g, v, obj, img), rtol=1e-5)
     assert float(inn["edge"]) == 0.0
     for k in ("ssi", "reg", "berhu", "scale", "norm"):     # nothing else changes
         assert float(sil[k]) == float(inn[k]), k
     # without an object mask the two variants are the same loss (stencil inside valid)
-    _, a = L.total_depth_loss(p, g, v, None, img, K)
-    _, b = L.total_depth_loss(p, g, v, None, img, K, L.DepthLossConfig(edge_sites="interior"))
     assert float(a["edge"]) == float(b["edge"]) > 0.0
 
 

@@ -50,11 +50,18 @@ def model():
 
 
 def _perturb(tree, seed, scale=0.05, pred=lambda path: True):
+    """Seeded noise added to the leaves ``pred`` selects (float32; added in NumPy: an eager JAX
+    add would compile a program per leaf shape)."""
     rng = np.random.default_rng(seed)
     flat = flatten_tree(tree)
-    out = {k: (v + jnp.asarray(scale * rng.normal(size=v.shape).astype(np.float32))
+    out = {k: (jnp.asarray(np.asarray(v) + scale * rng.normal(size=v.shape).astype(np.float32))
                if pred(k) else v) for k, v in flat.items()}
     return unflatten_tree(out)
+
+
+def _zeros(shapes):
+    """Zero leaves for a param-shape tree (NumPy: ``jnp.zeros`` compiles per shape)."""
+    return jax.tree_util.tree_map(lambda s: np.zeros(s.shape, np.float32), shapes)
 
 
 # ------------------------------------------------------------------ whole model
@@ -83,11 +90,11 @@ def test_zero_init_is_bit_identical_to_vanilla_dav2(model):
     np.testing.assert_array_equal(np.asarray(diag["s_a"]), [1.0, 1.0])
     # negative control: a non-zero residual conv changes the output, so the check can fail
     for lvl in (1, 4):
-        pert = _perturb(p["scaler"], 3, pred=lambda k, l=lvl: k.startswith(f"level_{l}/zero_conv"))
-        y1, aux1 = model["apply_sr"]({"depth": p["depth"], "scaler": pert}, x)
+        pert = {"depth": p["depth"], "scaler": _perturb(
+            p["scaler"], 3, pred=lambda k, l=lvl: k.startswith(f"level_{l}/zero_conv"))}
+        y1, _ = model["apply_sr"](pert, x)
         assert not np.array_equal(np.asarray(y1), np.asarray(y0)), lvl
-        diag = ts.scaling_ratio(aux1["scaler_in"][lvl], aux1["scaler_out"][lvl])
-        assert float(diag["rel_change"]) > 0.0
+        assert float(sr.scaler_diagnostics(pert, CFG, x)[lvl]["rel_change"]) > 0.0
     assert sr.apply_jit._cache_size() == before  # one trace per shape (fixture's first call)
 
 
@@ -97,7 +104,9 @@ def test_train_step_updates_only_scaler_params(model):
     B, H, W = X_SHAPE[:3]
     gt = jnp.asarray(rng.uniform(0.5, 3.0, (B, H, W)).astype(np.float32))
     valid = jnp.asarray(rng.uniform(size=(B, H, W)) > 0.1)
-    obj = jnp.zeros((B, H, W), bool).at[:, 10:30, 15:40].set(True)
+    obj = np.zeros((B, H, W), bool)
+    obj[:, 10:30, 15:40] = True
+    obj = jnp.asarray(obj)
     img = jnp.asarray(rng.uniform(size=(B, H, W, 3)).astype(np.float32))
     K = jnp.asarray([[40.0, 0, 28], [0, 40.0, 21], [0, 0, 1]], jnp.float32)
     tx = optax.multi_transform({"trainable": optax.adamw(1e-2, weight_decay=1e-3),
@@ -161,15 +170,20 @@ def test_predict_depth_with_prior_and_trace_count(model):
     # reference: the DAv2 pipeline assembled by hand with the vanilla model (== ours at init)
     xpre = jax.jit(lambda r: dav2.preprocess(r, 42))(rgb)
     assert xpre.shape == X_SHAPE
-    base = model["apply_dav2"](p["depth"], xpre)
-    base = jax.jit(lambda b: resize_bilinear_align_corners(b[..., None], (30, 40))[..., 0])(base)
-    ref, ref_used = jax.jit(lambda b, r: sr.apply_depth_prior(b, r, pred_kind="depth"))(base, raw)
+
+    @jax.jit
+    def resize_and_prior(b, r):  # one program for the two steps after the network
+        b = resize_bilinear_align_corners(b[..., None], (30, 40))[..., 0]
+        return b, sr.apply_depth_prior(b, r, pred_kind="depth")
+
+    base, (ref, ref_used) = resize_and_prior(model["apply_dav2"](p["depth"], xpre), raw)
+    d, base = np.asarray(d), np.asarray(base)  # indexed below: NumPy, not eager JAX slices
     np.testing.assert_array_equal(np.asarray(ref_used), [True, False])
-    np.testing.assert_allclose(np.asarray(d), np.asarray(ref), rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(np.asarray(d[1]), np.asarray(base[1]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(d, np.asarray(ref), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(d[1], base[1], rtol=1e-5, atol=1e-6)
     v = raw[0] > 0
-    assert np.asarray(d[0]).min() >= raw[0][v].min() - 1e-4
-    assert np.asarray(d[0]).max() <= raw[0][v].max() + 1e-4
+    assert d[0].min() >= raw[0][v].min() - 1e-4
+    assert d[0].max() <= raw[0][v].max() + 1e-4
 
 
 # ------------------------------------------------------------------ modules
@@ -186,8 +200,7 @@ def test_efficient_attention_matches_numpy():
     m = ts.EfficientAttention(dim, kd, kd, heads)
     x = np.random.default_rng(6).normal(size=(2, 3, 5, dim)).astype(np.float32)
     shapes = jax.eval_shape(m.init, jax.random.PRNGKey(0), x)["params"]
-    params = _perturb(jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape), shapes), 7,
-                      scale=0.3)
+    params = _perturb(_zeros(shapes), 7, scale=0.3)
     y = np.asarray(jax.jit(lambda p, x: m.apply({"params": p}, x))(params, x))
     P = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), params)
     out = np.zeros((2, 3, 5, dim))
@@ -232,8 +245,7 @@ def test_inception_dwconv_branches():
     assert m.split == (160, 32, 32, 32)
     x = np.random.default_rng(8).normal(size=(2, 6, 13, dim)).astype(np.float32)
     shapes = jax.eval_shape(m.init, jax.random.PRNGKey(0), x)["params"]
-    params = _perturb(jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape), shapes), 9,
-                      scale=0.2)
+    params = _perturb(_zeros(shapes), 9, scale=0.2)
     assert params["dwconv_hw"]["kernel"].shape == (3, 3, 1, 32)
     assert params["dwconv_w"]["kernel"].shape == (1, 11, 1, 32)
     assert params["dwconv_h"]["kernel"].shape == (11, 1, 1, 32)
@@ -270,7 +282,8 @@ def test_token_scaler_zero_init_and_combine_modes(model):
             np.testing.assert_allclose(np.asarray(y), expect, rtol=1e-6, atol=1e-6)
             assert np.abs(np.asarray(d)).max() > 0
     blk = ts.InceptConvBlock(32, hidden=8)
-    bp = jax.eval_shape(blk.init, jax.random.PRNGKey(1), jnp.zeros((1, 4, 4, 32)))["params"]
+    bp = jax.eval_shape(blk.init, jax.random.PRNGKey(1),
+                        jax.ShapeDtypeStruct((1, 4, 4, 32), jnp.float32))["params"]
     assert bp["fc1"]["kernel"].shape == (32, 8) and bp["fc2"]["kernel"].shape == (8, 32)
     assert bp["token_mixer"]["dwconv_w"]["kernel"].shape == (1, 11, 1, 4)
     assert bp["token_mixer"]["dwconv_hw"]["kernel"].shape == (3, 3, 1, 4)
@@ -323,12 +336,13 @@ def test_depth_prior_formula_and_fallback(kind):
     jf = jax.jit(lambda p, r: sr.apply_depth_prior(p, r, pred_kind=kind))
     for f in (lambda p, r: sr.apply_depth_prior(p, r, pred_kind=kind), jf):
         ds, used = f(pred, raw)
+        ds = np.asarray(ds)  # sliced below: NumPy, not eager JAX slices
         np.testing.assert_array_equal(np.asarray(used), [True, True, False])
         ref = _np_prior(pred[:2], raw[:2], kind)
-        np.testing.assert_allclose(np.asarray(ds[:2]), ref, rtol=1e-5)
-        np.testing.assert_allclose(np.asarray(ds[:2]), Z[:2], rtol=1e-4)  # scale recovered
-        np.testing.assert_array_equal(np.asarray(ds[2]), pred[2])  # fallback, untouched
-        assert np.all(np.isfinite(np.asarray(ds)))
+        np.testing.assert_allclose(ds[:2], ref, rtol=1e-5)
+        np.testing.assert_allclose(ds[:2], Z[:2], rtol=1e-4)  # scale recovered
+        np.testing.assert_array_equal(ds[2], pred[2])  # fallback, untouched
+        assert np.all(np.isfinite(ds))
     # few valid pixels (below min_valid_pixels / min_valid_fraction) -> fallback
     sparse = np.zeros_like(raw)
     sparse[:, :3, :3] = 1.5
@@ -340,8 +354,8 @@ def test_depth_prior_formula_and_fallback(kind):
     _, used = sr.apply_depth_prior(pred, sparse, pred_kind=kind, min_valid_pixels=9,
                                    min_valid_fraction=0.5)
     np.testing.assert_array_equal(np.asarray(used), [False] * 3)
-    # single image
-    d1, u1 = sr.apply_depth_prior(pred[0], raw[0], pred_kind=kind)
+    # single image (jitted: eager, the new shapes would compile each op again)
+    d1, u1 = jf(pred[0], raw[0])
     assert d1.shape == (20, 24) and bool(u1)
 
 
@@ -388,7 +402,7 @@ def test_bad_input_names_the_argument(model):
     with pytest.raises(ValueError, match="params"):
         sr.apply({"depth": p["depth"]}, CFG, x)
     with pytest.raises(ValueError, match="x"):
-        sr.apply(p, CFG, x[..., :2])
+        sr.apply(p, CFG, np.asarray(x)[..., :2])
     with pytest.raises(ValueError, match="depth_prior"):
         sr.predict_depth(p, CFG, np.zeros((2, 30, 40, 3), np.uint8),
                          depth_prior=np.zeros((2, 30, 41), np.float32), input_size=28)

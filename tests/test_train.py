@@ -1,9 +1,11 @@
 """Tests of the token-scaler fine-tuning loop (singref6d_jax.train).
 
 Mechanics are tested with the tiny stand-in model (same {"depth", "scaler"} layout as
-SingRefDepth) on 56x70 synthetic frames; every run shares one JAX persistent compilation
-cache (set here, the tests being the entry point) so the identical train step is compiled
-once.
+SingRefDepth) on 56x70 synthetic frames; every run, here and in the subprocesses, shares the
+session's JAX persistent compilation cache (tests/conftest.py, through the environment), so
+the identical train step is compiled once. Not a folder of this module's own: JAX opens its
+cache once per process and the folder's path is part of each cache key, so after a switch
+nothing compiled before it (other files, this process) or elsewhere (a subprocess) matches.
 """
 import json
 import math
@@ -60,25 +62,14 @@ def _subprocess_env(**extra):
     return env
 
 
-@pytest.fixture(scope="module", autouse=True)
-def cache_dir(tmp_path_factory):
-    """One persistent compilation cache for this module's runs (a process-wide JAX
-    setting: the test process is the entry point); the previous setting is restored."""
-    d = tmp_path_factory.mktemp("jax_compile_cache")
-    before = jax.config.jax_compilation_cache_dir
-    jax.config.update("jax_compilation_cache_dir", str(d))
-    yield d
-    jax.config.update("jax_compilation_cache_dir", before)
-
-
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory):
     """The uninterrupted reference run: 8 epochs x 4 steps of batch 4."""
     out = tmp_path_factory.mktemp("full_run")
     cfg = _cfg(out, eval_at_start=True)
-    init = build_model(cfg).params
-    init_np = jax.tree.map(np.asarray, init)
-    res = run(cfg)
+    model = build_model(cfg)   # what run(cfg) builds; built here to keep its initial params
+    init_np = jax.tree.map(np.asarray, model.params)
+    res = run(cfg, model=model)
     return {"cfg": cfg, "res": res, "init": init_np, "out": out}
 
 
@@ -163,7 +154,6 @@ KILL_SCRIPT = r"""
 import json, os, pathlib, re, signal, sys
 import jax
 jax.config.update("jax_default_matmul_precision", "highest")
-jax.config.update("jax_compilation_cache_dir", {cache!r})
 from singref6d_jax.train import config_from_dict, run
 cfg = config_from_dict(json.loads({cfg!r}))
 pat = re.compile(r"^8\.orbax-checkpoint-tmp")
@@ -180,12 +170,11 @@ print("NOT KILLED")
 """
 
 
-def test_killed_mid_save_then_resume_reproduces_uninterrupted_run(full_run, tmp_path,
-                                                                 cache_dir):
+def test_killed_mid_save_then_resume_reproduces_uninterrupted_run(full_run, tmp_path):
     ref = full_run["res"]
     out = tmp_path / "killed"
     cfg = _cfg(out, eval_at_start=True)
-    code = KILL_SCRIPT.format(cfg=json.dumps(config_to_dict(cfg)), cache=str(cache_dir))
+    code = KILL_SCRIPT.format(cfg=json.dumps(config_to_dict(cfg)))
     p = subprocess.run([sys.executable, "-c", code], env=_subprocess_env(), cwd=tmp_path,
                        capture_output=True, text=True, timeout=400)
     assert p.returncode == -signal.SIGKILL, (p.returncode, p.stdout[-2000:], p.stderr[-4000:])
@@ -412,47 +401,52 @@ import json, sys
 import jax
 import numpy as np
 jax.config.update("jax_default_matmul_precision", "highest")
-from singref6d_jax.train import TrainConfig, run
+from singref6d_jax.train import TrainConfig, config_from_dict, make_trainer, run
 assert jax.device_count() == 4, jax.devices()
-out = {}
-for nd in (4, 1):
-    cfg = TrainConfig.create(model="tiny", height=56, width=70, synthetic_scenes=5,
-                             synthetic_frames=4, batch_size=4, epochs=2, warmup_epochs=0.5,
-                             lr=5e-3, flip=True, log_every=1, eval_every=0, progress=False,
-                             num_workers=2, num_devices=nd, out_dir=sys.argv[1] + f"/d{nd}")
-    r = run(cfg)
-    x = r.trainer.shard_batch({"x": np.zeros((4, 3), np.float32)}, 4)["x"]
-    out[nd] = {"losses": [l for _, l in r.losses],
-               "params": [np.asarray(p).ravel().tolist()
-                          for p in jax.tree_util.tree_leaves(r.state["params"])],
-               "eval": r.eval, "ndev": r.summary["num_devices"],
-               "shards": sorted(int(s.data.shape[0]) for s in x.addressable_shards),
-               "devices": len(x.sharding.device_set)}
-print("RESULT" + json.dumps(out))
+
+def shards(tr):
+    x = tr.shard_batch({"x": np.zeros((4, 3), np.float32)}, 4)["x"]
+    return {"shards": sorted(int(s.data.shape[0]) for s in x.addressable_shards),
+            "devices": len(x.sharding.device_set), "ndev": tr.num_devices}
+
+r = run(config_from_dict(json.loads(sys.argv[1])))
+out = {"losses": [l for _, l in r.losses],
+       "params": [np.asarray(p).ravel().tolist()
+                  for p in jax.tree_util.tree_leaves(r.state["params"])],
+       "eval": r.eval, "run_ndev": r.summary["num_devices"], **shards(r.trainer)}
+# num_devices=1 of the 4: the mesh run() builds from the config (make_trainer's default)
+one = make_trainer(lambda p, x: x, cfg=TrainConfig.create(batch_size=4, num_devices=1),
+                   steps_per_epoch=1)
+print("RESULT" + json.dumps({"four": out, "one": shards(one)}))
 """
 
 
-def test_four_devices_match_one_device(tmp_path):
+def test_four_devices_match_one_device(full_run, tmp_path):
+    """The module's uninterrupted run (one device) repeated on a 4-device data mesh, in a
+    subprocess (the CPU device count is fixed when a process starts)."""
     env = _subprocess_env(XLA_FLAGS="--xla_force_host_platform_device_count=4",
                           JAX_PLATFORMS="cpu")
-    p = subprocess.run([sys.executable, "-c", DP_SCRIPT, str(tmp_path)], env=env, cwd=tmp_path,
-                       capture_output=True, text=True, timeout=400)
+    cfg = _cfg(tmp_path / "d4", eval_at_start=True, num_devices=4)
+    p = subprocess.run([sys.executable, "-c", DP_SCRIPT, json.dumps(config_to_dict(cfg))],
+                       env=env, cwd=tmp_path, capture_output=True, text=True, timeout=400)
     assert p.returncode == 0, p.stderr[-4000:]
     line = [l for l in p.stdout.splitlines() if l.startswith("RESULT")][-1]
     out = json.loads(line[len("RESULT"):])
-    four, one = out["4"], out["1"]
-    assert four["ndev"] == 4 and one["ndev"] == 1
+    four, one, ref = out["four"], out["one"], full_run["res"]
+    assert four["run_ndev"] == four["ndev"] == 4 and ref.summary["num_devices"] == 1
     assert four["devices"] == 4 and four["shards"] == [1, 1, 1, 1]
-    assert one["devices"] == 1 and one["shards"] == [4]
-    a, b = np.array(four["losses"]), np.array(one["losses"])
-    assert a.shape == b.shape == (8,)
+    assert one["ndev"] == 1 and one["devices"] == 1 and one["shards"] == [4]
+    a, b = np.array(four["losses"]), np.array([l for _, l in ref.losses])
+    assert a.shape == b.shape == (32,)
     assert np.max(np.abs(a - b)) / np.max(np.abs(b)) <= 1e-5
-    for x, y in zip(four["params"], one["params"]):
-        x, y = np.array(x), np.array(y)
+    ref_params = _leaves(ref.state["params"])
+    assert len(four["params"]) == len(ref_params)
+    for x, y in zip(four["params"], ref_params):
+        x, y = np.array(x), y.ravel()
         assert np.max(np.abs(x - y)) / max(np.max(np.abs(y)), 1e-12) <= 1e-5
     # the training moved the params (otherwise equality would be vacuous)
     assert not np.allclose(b[0], b[-1])
-    for k, v in one["eval"].items():
+    for k, v in ref.eval.items():
         assert abs(four["eval"][k] - v) <= 1e-5 * max(abs(v), 1.0), k
 
 
@@ -591,8 +585,10 @@ def test_flip_mirrors_backprojection():
     b["K"][:, 0, 2] = rng.uniform(7, 12, 3)
     b["K"][:, 0, 1] = rng.uniform(-0.5, 0.5, 3)
     flip = jnp.array([True, False, True])
-    f = flip_batch({k: jnp.asarray(v) for k, v in b.items()}, flip)
-    ff = flip_batch(f, flip)
+    flip_jit = jax.jit(flip_batch)  # one program (eager, each op would compile one)
+    f = flip_jit(b, flip)
+    ff = jax.tree.map(np.asarray, flip_jit(f, flip))
+    f = jax.tree.map(np.asarray, f)
     for k in ("rgb", "depth", "valid", "obj_mask"):
         assert np.array_equal(np.asarray(ff[k]), b[k]), k
     np.testing.assert_allclose(np.asarray(ff["K"]), b["K"], rtol=1e-6)

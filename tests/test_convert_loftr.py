@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 import torch
@@ -118,27 +117,31 @@ def test_batchnorm_folding_equals_torch_conv_bn():
     import flax.linen as nn
     from singref6d_jax.models.loftr.backbone import BasicBlock, ResNetFPN82
 
-    xj = jnp.asarray(x.numpy().transpose(0, 2, 3, 1))
+    # each layer jitted: one program per layer instead of an eager op (and its compile) per
+    # convolution, bias and activation
+    stem_fn = jax.jit(lambda p, x: nn.relu(nn.Conv(32, (7, 7), (2, 2), ((3, 3), (3, 3))).apply(
+        {"params": p}, x)))
+    xj = x.numpy().transpose(0, 2, 3, 1)
     bb = params["backbone"]
-    stem = nn.relu(nn.Conv(32, (7, 7), (2, 2), ((3, 3), (3, 3))).apply({"params": bb["conv1"]}, xj))
+    stem = stem_fn(bb["conv1"], xj)
     np.testing.assert_allclose(np.asarray(stem), ref_stem.numpy().transpose(0, 2, 3, 1),
                                rtol=0, atol=2e-5 * float(ref_stem.abs().max()))
     h = stem
+    block1 = jax.jit(BasicBlock(32, 1).apply)
     for name in ("layer1_0", "layer1_1"):
-        h = BasicBlock(32, 1).apply({"params": bb[name]}, h)
-    h = BasicBlock(48, 2).apply({"params": bb["layer2_0"]}, h)
+        h = block1({"params": bb[name]}, h)
+    h = jax.jit(BasicBlock(48, 2).apply)({"params": bb["layer2_0"]}, h)
     np.testing.assert_allclose(np.asarray(h), ref_block.numpy().transpose(0, 2, 3, 1),
                                rtol=0, atol=2e-5 * float(ref_block.abs().max()))
-    c, f = ResNetFPN82(32, (32, 48, 64)).apply({"params": bb}, xj)
+    c, f = jax.jit(ResNetFPN82(32, (32, 48, 64)).apply)({"params": bb}, xj)
     for ours, theirs in ((c, ref[0]), (f, ref[1])):
         t = theirs.numpy().transpose(0, 2, 3, 1)
         assert np.abs(np.asarray(ours) - t).max() <= 1e-5 * np.abs(t).max()
     # without folding (running stats ignored) the result would be far off: the test has power
     unfolded = jax.tree_util.tree_map(lambda a: a, params)
     sd = m.state_dict()
-    unfolded["backbone"]["conv1"]["kernel"] = jnp.asarray(sd["backbone.conv1.weight"].numpy().transpose(2, 3, 1, 0))
-    stem_bad = nn.relu(nn.Conv(32, (7, 7), (2, 2), ((3, 3), (3, 3))).apply(
-        {"params": unfolded["backbone"]["conv1"]}, xj))
+    unfolded["backbone"]["conv1"]["kernel"] = sd["backbone.conv1.weight"].numpy().transpose(2, 3, 1, 0)
+    stem_bad = stem_fn(unfolded["backbone"]["conv1"], xj)
     assert np.abs(np.asarray(stem_bad) - ref_stem.numpy().transpose(0, 2, 3, 1)).max() > 1e-2
 
 
@@ -156,12 +159,14 @@ def test_load_rejects_wrong_kind_and_tampered_arrays(tmp_path):
     with pytest.raises(ValueError, match="kind"):
         load(npz)
     meta["kind"] = "loftr"
-    meta["config"]["block_dims"] = [32, 48, 96]       # sidecar no longer fits the arrays
+    small = dict(meta["config"])
+    # sidecar no longer fits the arrays: the released widths (whose parameter shapes the tests
+    # above have computed already, so that the check traces no other architecture)
+    meta["config"].update(initial_dim=128, block_dims=[128, 196, 256])
     side.write_text(json.dumps(meta))
     with pytest.raises(CheckpointMismatchError):
         load(npz)
-    meta["config"]["block_dims"] = [32, 48, 64]
-    meta["config"]["not_a_field"] = 1
+    meta["config"] = dict(small, not_a_field=1)
     side.write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="not_a_field"):
         load(npz)

@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 
 import jax
-import jax.numpy as jnp
 import flax.linen as nn
 import torch
 
@@ -44,11 +43,12 @@ def convert_official(model, tmp_path, name: str, **options):
 
 
 _apply = jax.jit(partial(da.apply, return_features=True), static_argnums=1)
-_apply_plain = jax.jit(da.apply, static_argnums=1)
+# one small program instead of an eager op (and its compile) per step of the cubic resize
+_preprocess = jax.jit(da.preprocess)
 
 
 def _nhwc(x):
-    return jnp.asarray(x.transpose(0, 2, 3, 1))
+    return np.ascontiguousarray(x.transpose(0, 2, 3, 1))
 
 
 def _check_official(model, params, cfg, shape, layers):
@@ -198,7 +198,7 @@ def test_predict_depth_matches_infer_image(official_reduced, metric):
     batch = np.stack([rgb, rgb[:, ::-1]])
     # preprocessing alone (our cubic resize emulates cv2.INTER_CUBIC)
     ref_in, _ = m.image2tensor(np.ascontiguousarray(rgb[..., ::-1]), 518)
-    ours_in = np.asarray(da.preprocess(rgb)).transpose(0, 3, 1, 2)
+    ours_in = np.asarray(_preprocess(rgb)).transpose(0, 3, 1, 2)
     pre_err = float(np.abs(ours_in - ref_in.numpy()).max())
     out = np.asarray(da.predict_depth(params, cfg, batch))
     assert out.shape == (2, 300, 451) and out.dtype == np.float32
@@ -213,16 +213,29 @@ def test_predict_depth_matches_infer_image(official_reduced, metric):
 
 # ---------------------------------------------------------------------- small model API
 
+# the input batch of the small-model tests (its forward, ``tiny_ref``, is computed once)
+_X = np.random.default_rng(1).standard_normal((3, 56, 84, 3)).astype(np.float32)
+
+
 @pytest.fixture(scope="module")
 def tiny():
-    cfg = TINY_DAV2.replace(metric=False, max_depth=1.0)       # the relative (ReLU) head
+    # the relative (ReLU) head; whole-batch attention (attn_q_chunk=0), the reference of the
+    # chunking test, so that the tests share its forward program
+    cfg = TINY_DAV2.replace(metric=False, max_depth=1.0, attn_q_chunk=0)
     params = da.init(jax.random.PRNGKey(0), cfg)
     # push the random output away from the ReLU kink
-    params["depth_head"]["scratch"]["output_conv2_2"]["bias"] = jnp.ones((1,))
+    params["depth_head"]["scratch"]["output_conv2_2"]["bias"] = np.ones((1,), np.float32)
     return cfg, params
 
 
-def test_hook_in_parent_module_identity_and_addressable_features(tiny):
+@pytest.fixture(scope="module")
+def tiny_ref(tiny):
+    """``_apply`` of the small model on ``_X`` (depth, features), as NumPy."""
+    cfg, params = tiny
+    return jax.tree_util.tree_map(np.asarray, _apply(params, cfg, _X))
+
+
+def test_hook_in_parent_module_identity_and_addressable_features(tiny, tiny_ref):
     cfg, params = tiny
     calls = []
 
@@ -240,55 +253,53 @@ def test_hook_in_parent_module_identity_and_addressable_features(tiny):
                 return f + self.zero_convs[level - 1](f)
             return self.dav2(x, hook=hook, return_features=True)
 
-    x = jax.random.normal(jax.random.PRNGKey(1), (2, 56, 84, 3))
-    shapes = jax.eval_shape(Scaled(cfg).init, jax.random.PRNGKey(2), x)["params"]
+    shapes = jax.eval_shape(Scaled(cfg).init, jax.random.PRNGKey(2), _X)["params"]
     assert set(shapes) == {"dav2", "zero_convs_0", "zero_convs_1", "zero_convs_2", "zero_convs_3"}
     assert jax.tree_util.tree_structure(shapes["dav2"]) == jax.tree_util.tree_structure(params)
-    pp = {k: {"kernel": jnp.zeros(v["kernel"].shape), "bias": jnp.zeros(v["bias"].shape)}
+    pp = {k: {"kernel": np.zeros(v["kernel"].shape, np.float32), "bias": np.zeros(v["bias"].shape, np.float32)}
           for k, v in shapes.items() if k != "dav2"}  # the zero-init convs
     pp["dav2"] = params
     calls.clear()
     run = jax.jit(Scaled(cfg).apply)
-    out, feats = run({"params": pp}, x)
-    base = _apply_plain(params, cfg, x)
-    np.testing.assert_array_equal(np.asarray(out), np.asarray(base))
+    out, feats = run({"params": pp}, _X)
+    base = tiny_ref[0]
+    np.testing.assert_array_equal(np.asarray(out), base)
     h, w, C = 4, 6, cfg.features
     assert [c[0] for c in calls] == [4, 3, 2, 1]
-    assert [c[1] for c in calls] == [(2, 2, 3, C), (2, h, w, C), (2, 2 * h, 2 * w, C), (2, 4 * h, 4 * w, C)]
-    assert [f.shape for f in feats["F"]] == [(2, 16, 24, C), (2, 8, 12, C), (2, 4, 6, C), (2, 2, 3, C)]
-    assert [f.shape for f in feats["F_fused"]] == [(2, 32, 48, C), (2, 16, 24, C), (2, 8, 12, C), (2, 4, 6, C)]
-    assert feats["pre"].shape == (2, 56, 84)
-    np.testing.assert_array_equal(np.asarray(jax.nn.relu(feats["pre"])), np.asarray(out))
-    # the hook really feeds the fusion: a non-zero scaler changes the output (float32 as the
-    # zeros above: a weakly typed jnp.full would retrace and recompile ``run``)
-    pp["zero_convs_2"] = {"kernel": np.full((1, 1, C, C), 0.5, np.float32), "bias": jnp.zeros((C,))}
-    out2, _ = run({"params": pp}, x)
-    assert float(jnp.abs(out2 - base).max()) > 1e-3
+    assert [c[1] for c in calls] == [(3, 2, 3, C), (3, h, w, C), (3, 2 * h, 2 * w, C), (3, 4 * h, 4 * w, C)]
+    assert [f.shape for f in feats["F"]] == [(3, 16, 24, C), (3, 8, 12, C), (3, 4, 6, C), (3, 2, 3, C)]
+    assert [f.shape for f in feats["F_fused"]] == [(3, 32, 48, C), (3, 16, 24, C), (3, 8, 12, C), (3, 4, 6, C)]
+    assert feats["pre"].shape == (3, 56, 84)
+    np.testing.assert_array_equal(np.maximum(np.asarray(feats["pre"]), 0), np.asarray(out))
+    # the hook really feeds the fusion: a non-zero scaler changes the output (float32 arrays
+    # as the zeros above, so that ``run`` is not traced and compiled again)
+    pp["zero_convs_2"] = {"kernel": np.full((1, 1, C, C), 0.5, np.float32), "bias": np.zeros((C,), np.float32)}
+    out2, _ = run({"params": pp}, _X)
+    assert float(np.abs(np.asarray(out2) - base).max()) > 1e-3
 
 
 def test_hook_must_keep_shape(tiny):
     cfg, params = tiny
-    x = jnp.zeros((1, 28, 28, 3))
+    x = np.zeros((1, 28, 28, 3), np.float32)
     with pytest.raises(ValueError, match="hook"):
         jax.jit(partial(da.apply, hook=lambda level, f: f[:, :1]), static_argnums=1)(params, cfg, x)
 
 
-def test_output_scale_multiplies_depth(tiny):
+def test_output_scale_multiplies_depth(tiny, tiny_ref):
     cfg, params = tiny
-    x = jax.random.normal(jax.random.PRNGKey(1), (2, 56, 84, 3))
-    base = np.asarray(_apply_plain(params, cfg, x))
-    scaled = np.asarray(_apply_plain(params, cfg, x, output_scale=jnp.array([2.0, 0.5])))
-    np.testing.assert_allclose(scaled[0], 2.0 * base[0], rtol=1e-6)
-    np.testing.assert_allclose(scaled[1], 0.5 * base[1], rtol=1e-6)
+    base = tiny_ref[0]
+    scale = np.array([2.0, 0.5, 3.0], np.float32)
+    scaled = np.asarray(_apply(params, cfg, _X, output_scale=scale)[0])
+    for i, s in enumerate(scale):
+        np.testing.assert_allclose(scaled[i], s * base[i], rtol=1e-6)
     with pytest.raises(ValueError, match="output_scale"):
-        _apply_plain(params, cfg, x, output_scale=jnp.ones((3,)))
+        _apply(params, cfg, _X, output_scale=np.ones((2,), np.float32))
 
 
-def test_bf16_compute_deviation(tiny):
+def test_bf16_compute_deviation(tiny, tiny_ref):
     cfg, params = tiny
-    x = jax.random.normal(jax.random.PRNGKey(1), (2, 56, 84, 3))
-    f32 = np.asarray(_apply_plain(params, cfg, x))
-    bf = np.asarray(_apply_plain(params, cfg.replace(dtype="bfloat16"), x))
+    f32 = tiny_ref[0]
+    bf = np.asarray(_apply(params, cfg.replace(dtype="bfloat16"), _X)[0])
     assert bf.dtype == np.float32
     err = rel_err(bf, f32)
     print(f"bf16 vs f32 rel err {err:.2e}")
@@ -296,15 +307,17 @@ def test_bf16_compute_deviation(tiny):
 
 
 @pytest.mark.parametrize("B,chunk", [(1, 5), (3, 7), (3, 2)])
-def test_attention_chunking_equals_unchunked(tiny, B, chunk):
+def test_attention_chunking_equals_unchunked(tiny, tiny_ref, B, chunk):
     """Query-chunked attention (balanced chunks per image; unrolled for few steps, a loop
-    for many) computes the same depth and encoder tokens as whole-batch attention.
+    for many) computes the same depth and encoder tokens as whole-batch attention (the
+    first ``B`` images of the shared reference batch).
     56x84 -> 4x6 patches + class token = 25 tokens: chunk 5 -> 5 steps (unrolled), chunk 7 ->
     4 chunks of 7/7/7/4 rows x 3 images = 12 steps (unrolled), chunk 2 -> 13 x 3 = 39 steps
     (the loop, with padded rows)."""
     cfg, params = tiny
-    x = jax.random.normal(jax.random.PRNGKey(B), (B, 56, 84, 3))
-    ref_d, ref_f = _apply(params, cfg.replace(attn_q_chunk=0), x)
+    assert cfg.attn_q_chunk == 0
+    x = _X[:B]
+    ref_d, ref_f = jax.tree_util.tree_map(lambda a: a[:B], tiny_ref)
     # one trace gives both the program that runs and the jaxpr inspected below
     traced = _apply.trace(params, cfg.replace(attn_q_chunk=chunk), x)
     d, f = traced.lower().compile()(params, x)
@@ -325,13 +338,14 @@ def test_predict_depth_traces_once_per_shape(tiny):
     b = da.predict_depth(params, cfg, rng.integers(0, 256, (2, 40, 60, 3), dtype=np.uint8), input_size=28)
     assert traces() == n0 + 1
     assert a.shape == b.shape == (2, 40, 60)
-    assert np.isfinite(np.asarray(a)).all()
+    a = np.asarray(a)
+    assert np.isfinite(a).all()
     da.predict_depth(params, cfg, img[:1], input_size=28)
     assert traces() == n0 + 2
     single = da.predict_depth(params, cfg, img[0], input_size=28)
     assert single.shape == (40, 60)
     assert traces() == n0 + 2  # same [1, H, W, 3] program
-    np.testing.assert_allclose(np.asarray(single), np.asarray(a[0]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(single), a[0], rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("bad,match", [
@@ -353,9 +367,9 @@ def test_predict_depth_rejects_bad_input(tiny, bad, match):
 def test_apply_rejects_bad_sizes(tiny):
     cfg, params = tiny
     with pytest.raises(ValueError, match="multiples of 14"):
-        da.apply(params, cfg, jnp.zeros((1, 30, 28, 3)))
+        da.apply(params, cfg, np.zeros((1, 30, 28, 3), np.float32))
     with pytest.raises(ValueError, match=r"\[B, H, W, 3\]"):
-        da.apply(params, cfg, jnp.zeros((28, 28, 3)))
+        da.apply(params, cfg, np.zeros((28, 28, 3), np.float32))
 
 
 def test_load_rejects_other_checkpoints(tmp_path, tiny):

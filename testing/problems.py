@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-__all__ = ["rigid_problem", "pair_batch"]
+__all__ = ["rigid_problem", "pair_batch", "angle_deg"]
 
 
 def rigid_problem(seed: int, n: int = 2000, outlier_frac: float = 0.5, noise: float = 0.002):
@@ -45,3 +45,16 @@ def pair_batch(pairs, depth: bool = True, key=None) -> dict:
         b["query_depth"] = np.stack([p.query.depth for p in pairs])
         b["ref_depth"] = np.stack([p.ref.depth for p in pairs])
     return b
+
+
+def angle_deg(A, B):
+    """Geodesic angle (degrees, float64) between rotations ``[..., 3, 3]`` (or the rotation
+    blocks of ``[..., 4, 4]`` poses), in NumPy, as ``geometry.rotation_error`` computes it:
+    ``atan2(|skew|, trace - 1)`` of ``A^T B`` (the tests' own arithmetic: eager jax.numpy would
+    compile a program per shape)."""
+    A = np.asarray(A, np.float64)[..., :3, :3]
+    B = np.asarray(B, np.float64)[..., :3, :3]
+    M = np.einsum("...ji,...jk->...ik", A, B)
+    w = np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0],
+                  M[..., 1, 0] - M[..., 0, 1]], -1)
+    return np.rad2deg(np.arctan2(np.linalg.norm(w, axis=-1), np.trace(M, 0, -2, -1) - 1.0))

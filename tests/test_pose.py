@@ -7,7 +7,7 @@ from hypothesis import given, settings, strategies as st
 from scipy.spatial.transform import Rotation
 
 from singref6d_jax import pose
-from testing.problems import rigid_problem
+from testing.problems import angle_deg, rigid_problem
 
 _problem = functools.partial(rigid_problem, outlier_frac=0.6)   # 60 % outliers unless given
 # The library's functions run jitted, as RANSAC and ICP call them, and the tests' own
@@ -22,18 +22,6 @@ _span_ratio = jax.jit(pose.span_ratio)
 P = 64
 N = 300
 ALL = np.ones(N, bool)
-
-
-def _angle_deg(A, B):
-    """Geodesic angle (degrees) between rotations ``[..., 3, 3]`` (or the rotation blocks of
-    ``[..., 4, 4]`` poses), as ``geometry.rotation_error``: ``atan2(|skew|, trace - 1)`` of
-    ``A^T B``."""
-    A = np.asarray(A, np.float64)[..., :3, :3]
-    B = np.asarray(B, np.float64)[..., :3, :3]
-    M = np.einsum("...ji,...jk->...ik", A, B)
-    w = np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0],
-                  M[..., 1, 0] - M[..., 0, 1]], -1)
-    return np.rad2deg(np.arctan2(np.linalg.norm(w, axis=-1), np.trace(M, 0, -2, -1) - 1.0))
 
 
 @settings(max_examples=25, deadline=None)
@@ -92,7 +80,7 @@ def test_ransac_60pct_outliers(prefilter):
     cfg = pose.RansacConfig(prefilter=prefilter)
     res = pose.solve_pose(jax.random.PRNGKey(0), src, dst, ALL, cfg=cfg)
     assert bool(res.valid)
-    assert _angle_deg(res.T, R) < 1.0
+    assert angle_deg(res.T, R) < 1.0
     assert np.linalg.norm(np.asarray(res.T)[:3, 3] - t) < 0.002
     found = np.asarray(res.inliers)
     assert (found & inl).sum() > 0.9 * inl.sum()      # recovers the true inliers
@@ -109,7 +97,7 @@ def test_ransac_padding_and_determinism():
     b = pose.solve_pose(k, np.r_[src, pad], np.r_[dst, -pad], valid)
     np.testing.assert_array_equal(np.asarray(a.T), np.asarray(b.T))
     assert not np.asarray(a.inliers)[n:].any()
-    assert _angle_deg(a.T, R) < 1.5
+    assert angle_deg(a.T, R) < 1.5
     # NaN entries that are marked valid are ignored rather than poisoning the result
     src2 = np.r_[src, pad].copy()
     src2[n:] = np.nan
@@ -142,7 +130,7 @@ def test_ransac_batched_matches_single():
     res = pose.solve_pose(jax.random.PRNGKey(1), src, dst)
     assert res.T.shape == (2, 4, 4) and res.valid.shape == (2,)
     for b in range(2):
-        assert _angle_deg(np.asarray(res.T)[b], p[b][2]) < 1.0
+        assert angle_deg(np.asarray(res.T)[b], p[b][2]) < 1.0
 
 
 def test_spectral_filter_ranks_inliers():

@@ -14,6 +14,7 @@ from singref6d_jax.roi import luma
 from singref6d_jax.verify import (VerifyConfig, View, _nearest, consistency, make_verifier,
                                   object_points, perturbation_rotations, rotation_grid,
                                   split_thresholds)
+from testing.problems import angle_deg
 
 HW = (120, 160)
 
@@ -42,17 +43,6 @@ def points(pair):
     pts, ok, _ = map(np.asarray, _object_points(jax.random.PRNGKey(0), vq, 128))
     return pts, ok
 
-
-def _angle_deg(A, B):
-    """Geodesic angle (degrees) between the rotations of ``A`` and ``B`` (``[..., 3, 3]`` or
-    ``[..., 4, 4]``), as ``geometry.rotation_error``: ``atan2(|skew|, trace - 1)`` of
-    ``A^T B``."""
-    A = np.asarray(A, np.float64)[..., :3, :3]
-    B = np.asarray(B, np.float64)[..., :3, :3]
-    M = np.einsum("...ji,...jk->...ik", A, B)
-    w = np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0],
-                  M[..., 1, 0] - M[..., 0, 1]], -1)
-    return np.rad2deg(np.arctan2(np.linalg.norm(w, axis=-1), np.trace(M, 0, -2, -1) - 1.0))
 
 
 def _built(vq, vr, cfg):
@@ -179,7 +169,7 @@ def test_rotation_grid_is_orthonormal_and_covers_so3():
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-5)
     # every random rotation has a grid rotation within ~25° (512 points on SO(3))
     Q = Rotation.random(200, random_state=0).as_matrix()
-    d = _angle_deg(Q[:, None].astype(np.float32), R[None])
+    d = angle_deg(Q[:, None].astype(np.float32), R[None])
     assert d.min(1).max() < 30.0
 
 
@@ -208,9 +198,9 @@ def test_verified_ransac_beats_a_wrong_consensus(pair, points):
     checked, *_ = _verified_ransac(jax.random.PRNGKey(1), key, src, dst, valid, vq, vr, cfg,
                                    VerifyConfig())
     gt = pair.T_q2r
-    assert _angle_deg(plain.T, gt) > 90                                  # matches alone: wrong
+    assert angle_deg(plain.T, gt) > 90                                  # matches alone: wrong
     assert bool(checked.valid) and int(checked.status) == status.OK
-    assert _angle_deg(checked.T, gt) < 2.0
+    assert angle_deg(checked.T, gt) < 2.0
     assert 0.2 < float(checked.confidence) <= 1.0
 
 
@@ -230,7 +220,7 @@ def test_verification_rejects_when_no_hypothesis_fits(pair, points):
     res, *_ = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(0), src, dst, valid,
                                vq, vr, cfg, VerifyConfig())
     assert bool(res.valid) and int(res.status) == status.OK
-    assert _angle_deg(res.T, pair.T_q2r) < 10.0
+    assert angle_deg(res.T, pair.T_q2r) < 10.0
     assert float(res.confidence) >= VerifyConfig().strong_score
     assert int(res.num_inliers) < cfg.min_inliers        # no support from the flipped matches
 
@@ -248,13 +238,13 @@ def test_geometric_hypotheses_and_icp_recover_a_pose_without_matches(pair):
                                       none, vq, vr, pose.RansacConfig(), cfg)
     assert hyp.shape == (32, 4, 4)
     gt = pair.T_q2r
-    err = _angle_deg(hyp, gt)
+    err = angle_deg(hyp, gt)
     conf = np.asarray(conf)
     assert err[np.argmax(conf)] < 10.0                  # the best-scored one is the pose
     assert conf[err > 30].max() < 0.5 * conf.max()
     assert np.all(np.isfinite(np.asarray(res.T)))
     if conf.max() >= cfg.strong_score:
-        assert bool(res.valid) and _angle_deg(res.T, gt) < 10.0
+        assert bool(res.valid) and angle_deg(res.T, gt) < 10.0
     else:                                               # too weak to stand without matches
         assert not bool(res.valid) and int(res.status) == status.TOO_FEW_MATCHES
     strong = VerifyConfig(geometric=1024, geometric_keep=32, min_score=0.5 * conf.max(),
@@ -262,7 +252,7 @@ def test_geometric_hypotheses_and_icp_recover_a_pose_without_matches(pair):
     res, *_ = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(0), src, src, none,
                                vq, vr, pose.RansacConfig(), strong)
     assert bool(res.valid) and int(res.status) == status.OK
-    assert _angle_deg(res.T, gt) < 10.0
+    assert angle_deg(res.T, gt) < 10.0
 
 
 def test_verified_ransac_one_trace_and_never_nan(pair, points):
@@ -348,8 +338,8 @@ def test_local_search_recovers_a_pose_turned_off_by_twelve_degrees(pair):
     assert Tp.shape == (6 * len(VerifyConfig().perturb_angles), 4, 4)
     assert np.all(np.isfinite(Tp))
     best = int(np.argmax(cp))
-    e0 = _angle_deg(T_off[0], gt)
-    eb = _angle_deg(Tp[best], gt)
+    e0 = angle_deg(T_off[0], gt)
+    eb = angle_deg(Tp[best], gt)
     assert e0 == pytest.approx(12.0, abs=0.1)
     assert eb < 6.0 and float(cp[best]) > float(c0[0])
 
@@ -373,8 +363,8 @@ def test_pattern_search_climbs_to_the_pose_from_eight_degrees_off(pair):
     out = _local_search(pair, T_off, cfg)
     Tc, c0, cc = out["climbed"], out["conf"], out["conf_climbed"]
     assert Tc.shape == (1, 4, 4) and np.all(np.isfinite(Tc))
-    assert _angle_deg(T_off[0], gt) == pytest.approx(8.0, abs=0.1)
-    assert _angle_deg(Tc[0], gt) < 2.5
+    assert angle_deg(T_off[0], gt) == pytest.approx(8.0, abs=0.1)
+    assert angle_deg(Tc[0], gt) < 2.5
     cq = pair.query.T_m2c[:3, 3]                             # object centre, query camera
     moved = lambda T: T[:3, :3] @ cq + T[:3, 3]                      # noqa: E731
     e_start = float(np.linalg.norm(moved(T_off[0]) - moved(gt)))
@@ -436,14 +426,14 @@ def test_pushed_centres_find_the_pose_at_a_large_viewpoint_gap():
     hyp_old = _hypotheses(jax.random.PRNGKey(1), vq, vr,
                           VerifyConfig(center_push=0.0, coarse_icp_iters=3, coarse_icp_dist=10.0,
                                        perturb_top=0))
-    assert _angle_deg(hyp_old, gt).min() > 45.0
+    assert angle_deg(hyp_old, gt).min() > 45.0
     src = np.zeros((16, 3), np.float32)
     res, hyp, conf = _verified_ransac(jax.random.PRNGKey(1), jax.random.PRNGKey(0), src, src,
                                       np.zeros(16, bool), vq, vr, pose.RansacConfig(),
                                       VerifyConfig(perturb_top=0))
-    err, conf = _angle_deg(hyp, gt), np.asarray(conf)
+    err, conf = angle_deg(hyp, gt), np.asarray(conf)
     assert err[np.argmax(conf)] < 10.0 and conf.max() >= VerifyConfig().strong_score
-    assert bool(res.valid) and _angle_deg(res.T, gt) < 10.0
+    assert bool(res.valid) and angle_deg(res.T, gt) < 10.0
 
 
 @pytest.mark.parametrize("kw", [dict(visible_score=0.0), dict(visible_score=1.5),

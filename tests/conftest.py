@@ -6,12 +6,18 @@ belong here; subprocesses started by tests inherit them through the environment)
 * ``JAX_DISABLE_MOST_OPTIMIZATIONS=1``: XLA skips its LLVM optimisation (backend level 0)
   but keeps the HLO passes, so programs compute the same values and compile several times
   faster -- the suite's models are tiny and compiling, not running, is most of its time;
+* ``XLA_FLAGS=--xla_cpu_use_fusion_emitters=false`` (added to the caller's flags): the CPU
+  backend emits its fused loops with the older element-wise emitter, which compiles the
+  suite's programs about twice as fast; results may differ from the default emitter's in
+  the last bit of float32, never more, and every process of the run (workers, subprocesses)
+  uses the same emitter, so programs compared bit for bit are compiled alike;
 * one persistent compilation cache for the whole session (``JAX_COMPILATION_CACHE_DIR``, and
   ``SINGREF6D_JAX_CACHE`` for the CLI's own cache), a fresh folder removed at exit: a
   subprocess (CLI, demo, training script) compiles what an earlier one already compiled
   only once, and the tests never read or write the user's ``~/.cache``.
 
-Set ``SINGREF6D_TEST_OPTIMIZE=1`` to run the suite with XLA's full optimisation instead.
+Set ``SINGREF6D_TEST_OPTIMIZE=1`` to run the suite with XLA's full optimisation and default
+emitters instead.
 
 Work is shared between the two worker processes (pytest-xdist ``--dist loadgroup``) one
 group of test files at a time: each file is a group of its own (its module fixtures are
@@ -32,6 +38,9 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
 if os.environ.get("SINGREF6D_TEST_OPTIMIZE", "0") != "1":
     os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+    _flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_use_fusion_emitters" not in _flags:
+        os.environ["XLA_FLAGS"] = (_flags + " --xla_cpu_use_fusion_emitters=false").strip()
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _cache = tempfile.mkdtemp(prefix="singref6d-test-xla-")
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)

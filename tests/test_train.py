@@ -55,10 +55,13 @@ def _jsonl(path):
         return [json.loads(line) for line in fh if line.strip()]
 
 
-def _subprocess_env(**extra):
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+def _subprocess_env(xla_flags=""):
+    """This process's environment for a training subprocess: the suite's XLA flags
+    (tests/conftest.py; the same compiler settings, so the same programs and results) plus
+    ``xla_flags``, and the repository on the import path."""
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + xla_flags).strip()
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
-    env.update(extra)
     return env
 
 
@@ -424,8 +427,8 @@ print("RESULT" + json.dumps({"four": out, "one": shards(one)}))
 def test_four_devices_match_one_device(full_run, tmp_path):
     """The module's uninterrupted run (one device) repeated on a 4-device data mesh, in a
     subprocess (the CPU device count is fixed when a process starts)."""
-    env = _subprocess_env(XLA_FLAGS="--xla_force_host_platform_device_count=4",
-                          JAX_PLATFORMS="cpu")
+    env = _subprocess_env("--xla_force_host_platform_device_count=4")
+    env["JAX_PLATFORMS"] = "cpu"
     cfg = _cfg(tmp_path / "d4", eval_at_start=True, num_devices=4)
     p = subprocess.run([sys.executable, "-c", DP_SCRIPT, json.dumps(config_to_dict(cfg))],
                        env=env, cwd=tmp_path, capture_output=True, text=True, timeout=400)

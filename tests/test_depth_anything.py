@@ -17,7 +17,8 @@ import jax
 import flax.linen as nn
 import torch
 
-from singref6d_jax.checkpoint import CheckpointFileError, CheckpointMismatchError, save_npz
+from singref6d_jax.checkpoint import (CheckpointFileError, CheckpointMismatchError, flatten_tree,
+                                     save_npz)
 from singref6d_jax.convert.depth import convert_file
 from singref6d_jax.models import depth_anything as da
 from testing.configs import TINY_DAV2
@@ -362,6 +363,20 @@ def test_predict_depth_rejects_bad_input(tiny, bad, match):
     with pytest.raises(ValueError, match=match) as e:
         da.predict_depth(params, cfg, bad)
     assert "rgb" in str(e.value)
+
+
+def test_param_shapes_ignore_fields_that_shape_no_parameter(tiny):
+    """``param_shapes`` (and so ``init`` and ``load``'s key check) looks shapes up per
+    architecture: a config that differs from the small model in every field it ignores has
+    exactly the parameters of its own abstract Flax init."""
+    cfg, params = tiny
+    other = cfg.replace(encoder="vits", dtype="bfloat16", attn_q_chunk=7, num_heads=4,
+                        pos_interp="size", metric=True, max_depth=20.0, input_size=112)
+    tree = jax.eval_shape(lambda k: da.DepthAnythingV2(other).init(k, np.zeros((1, 28, 28, 3))),
+                          jax.random.PRNGKey(0))
+    direct = {k: tuple(v.shape) for k, v in flatten_tree(tree["params"]).items()}
+    assert da.param_shapes(other) == da.param_shapes(cfg) == direct
+    assert {k: v.shape for k, v in flatten_tree(params).items()} == direct
 
 
 def test_apply_rejects_bad_sizes(tiny):

@@ -210,22 +210,20 @@ class DepthAnythingV2(nn.Module):
 def init(key: jax.Array, cfg: DepthAnythingConfig) -> dict:
     """Random parameters: a plain nested dict ``{"pretrained": ..., "depth_head": ...}``.
 
-    The tree structure comes from ``jax.eval_shape`` of the Flax init (no compilation); the
+    The tree structure is :func:`param_shapes` (an abstract Flax init, no compilation); the
     values are drawn on the host with NumPy, seeded by ``key`` (compiling the threefry init
     of ~240 tensors takes about a minute on a small CPU). Init scheme: kernels
     ``N(0, 1 / fan_in)``, biases and ``mask_token`` zero, LayerNorm scales and LayerScale
     gammas one, ``pos_embed`` ``N(0, 0.02^2)``, ``cls_token`` ``N(0, 1e-12)``. Real use loads
     converted weights (:func:`load`)."""
 
-    x = jax.ShapeDtypeStruct((1, 2 * cfg.patch_size, 2 * cfg.patch_size, 3), jnp.float32)
-    shapes = jax.eval_shape(lambda k: DepthAnythingV2(cfg).init(k, jnp.zeros(x.shape, x.dtype)), key)
-    flat = flatten_tree(shapes["params"])
+    shapes = param_shapes(cfg)
     seed = np.asarray(jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
                       else key).astype(np.uint32).ravel()
     rng = np.random.default_rng(seed)
     out = {}
-    for name in sorted(flat):
-        shape = tuple(flat[name].shape)
+    for name in sorted(shapes):
+        shape = shapes[name]
         leaf = name.rsplit("/", 1)[-1]
         if leaf in ("bias", "mask_token"):
             v = np.zeros(shape, np.float32)
@@ -240,14 +238,25 @@ def init(key: jax.Array, cfg: DepthAnythingConfig) -> dict:
             if "resize_layers_0" in name or "resize_layers_1" in name:  # ConvTranspose
                 fan_in = shape[-2]
             v = rng.standard_normal(shape) / np.sqrt(fan_in)
-        out[name] = jnp.asarray(v, jnp.float32)
+        # cast on the host: a float64 -> float32 conversion on the device compiles a program
+        # per shape
+        out[name] = jnp.asarray(np.asarray(v, np.float32), jnp.float32)
     return unflatten_tree(out)
 
 
 def param_shapes(cfg: DepthAnythingConfig) -> dict[str, tuple[int, ...]]:
     """Flat ``{"pretrained/blocks_0/attn/qkv/kernel": shape}`` of the parameters of ``cfg``
-    (computed abstractly, no arrays are allocated)."""
-    return dict(_param_shapes(cfg.replace(dtype="float32", attn_q_chunk=0)))
+    (computed abstractly, no arrays are allocated; cached per architecture)."""
+    return dict(_param_shapes(cfg.replace(**_SHAPE_FREE, input_size=cfg.patch_size)))
+
+
+# fields that change no parameter's name or shape, fixed before the shapes are looked up so
+# that configs differing only in them share one abstract init: the name, the compute dtype
+# and attention chunking, the head count (qkv is one [D, 3D] kernel for any count), the
+# position-embedding interpolation, the output activation and range, and (set from the patch
+# size above) the preprocessing size
+_SHAPE_FREE = dict(encoder="custom", dtype="float32", attn_q_chunk=0, num_heads=1,
+                   pos_interp="offset", metric=False, max_depth=1.0)
 
 
 @functools.lru_cache(maxsize=32)

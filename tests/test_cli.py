@@ -9,10 +9,11 @@ import cv2
 import numpy as np
 import pytest
 
-from singref6d_jax import cli
+from singref6d_jax import cli, pipeline
 from singref6d_jax.data.synthetic import make_pair
 from singref6d_jax.geometry import rotation_error
 from singref6d_jax.status import STATUS_NAMES
+from testing.reuse import reusing
 
 
 def _write_pair(d, pair, name):
@@ -52,6 +53,15 @@ def run(capsys):
         out = capsys.readouterr()
         return SimpleNamespace(returncode=rc, stdout=out.out, stderr=out.err)
     return in_process
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _reused_poses():
+    """``cli.main`` runs ``pipeline.infer`` once per pair, and pair 0 is in several lists
+    here: each distinct pair is posed once (``testing.reuse``)."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(pipeline, "infer", reusing(pipeline.infer))
+        yield
 
 
 @pytest.fixture(scope="module")

@@ -11,13 +11,22 @@ import pytest
 from singref6d_jax import demo as demo_mod
 from singref6d_jax import viz
 from singref6d_jax.status import NO_CONSENSUS, STATUS_NAMES
+from testing.reuse import reusing
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _demo_run(out, argv=None, infer=None):
-    """One demo run: ``scripts/demo.py``'s ``main(argv)``, else ``run_demo(out)`` with
-    ``infer`` in place of the pipeline's. Returns ``(out, run_demo's return value (None
+@pytest.fixture(scope="module")
+def pipeline_infer():
+    """The pipeline's ``infer``, each distinct input run once for this module
+    (``testing.reuse``): the demo calls it twice on its pair (the second call timed), and
+    both demo runs here have the same pair."""
+    return reusing(demo_mod.infer)
+
+
+def _demo_run(out, infer, argv=None):
+    """One demo run with ``infer`` in place of the pipeline's: ``scripts/demo.py``'s
+    ``main(argv)``, else ``run_demo(out)``. Returns ``(out, run_demo's return value (None
     from the script's main), result.json, stdout, the figures drawn)``.
 
     In this process, at the demo's default frame size: every run shares the compiled
@@ -27,8 +36,7 @@ def _demo_run(out, argv=None, infer=None):
     text = io.StringIO()
     with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(text):
         mp.setattr(viz, "pose_figure", lambda *a, **k: figs.append(real(*a, **k)) or figs[-1])
-        if infer is not None:
-            mp.setattr(demo_mod, "infer", infer)
+        mp.setattr(demo_mod, "infer", infer)
         if argv is None:
             res = demo_mod.run_demo(out)
         else:
@@ -37,17 +45,17 @@ def _demo_run(out, argv=None, infer=None):
 
 
 @pytest.fixture(scope="module")
-def default_run(tmp_path_factory):
+def default_run(tmp_path_factory, pipeline_infer):
     """The demo script with its defaults (but ``--out``)."""
     out = tmp_path_factory.mktemp("demo")
-    return _demo_run(out, ["--out", str(out)])
+    return _demo_run(out, pipeline_infer, ["--out", str(out)])
 
 
 @pytest.fixture(scope="module")
-def invalid_run(tmp_path_factory):
+def invalid_run(tmp_path_factory, pipeline_infer):
     """The demo on the real pipeline, with its answer turned into a failure (as RANSAC
     without consensus)."""
-    real = demo_mod.infer
+    real = pipeline_infer
 
     def failing(params, batch, config):
         out = dict(real(params, batch, config))
@@ -59,7 +67,7 @@ def invalid_run(tmp_path_factory):
         return out
 
     out = tmp_path_factory.mktemp("demo_invalid")
-    return _demo_run(out, infer=failing)
+    return _demo_run(out, failing)
 
 
 def test_demo_recovers_default_pose(default_run):

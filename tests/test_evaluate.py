@@ -16,6 +16,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from singref6d_jax import evaluate as ev
+from singref6d_jax import pipeline
 from singref6d_jax.data import synthetic as synth
 from singref6d_jax.data.base import DatasetError, MissingFileError
 from singref6d_jax.data.pairs import load_pairs
@@ -24,6 +25,7 @@ from singref6d_jax.metrics.pose import EvalModel, rotation_error_rad
 from singref6d_jax.pipeline import PipelineConfig, infer
 from singref6d_jax.status import NO_CONSENSUS, OK, STATUS_NAMES
 from testing.configs import FAST_VERIFY
+from testing.reuse import reusing
 from testing.writers import write_bop_tree
 
 HW = (160, 208)
@@ -46,13 +48,21 @@ def _spec(i, kind, angle, axis="z"):
                                 query_background="grass", ref_background="brick", seed=i)
 
 
+@pytest.fixture(scope="module")
+def pipeline_infer():
+    """``infer``, each distinct input run once for this module (``testing.reuse``): the
+    evaluation runs the first batch of each image shape twice (an untimed warm-up, then the
+    timed call)."""
+    return reusing(infer)
+
+
 def _cam_centre(T):
     T = np.asarray(T, np.float64)
     return -T[:3, :3].T @ T[:3, 3]
 
 
 # ---------------------------------------------------------------- synthetic end to end
-def test_synthetic_end_to_end_csv_summary_bins_and_failures(tmp_path):
+def test_synthetic_end_to_end_csv_summary_bins_and_failures(tmp_path, pipeline_infer):
     # one pair per viewpoint bin (angles chosen by hand), pair 2 forced to fail
     specs = [_spec(0, "box", 10.0), _spec(1, "mug", 55.0, "x"), _spec(2, "box", 100.0),
              _spec(3, "cylinder", 170.0, (1.0, 1.0, 0.0))]
@@ -63,7 +73,7 @@ def test_synthetic_end_to_end_csv_summary_bins_and_failures(tmp_path):
     calls = []
 
     def wrapped(params, batch, config):
-        out = dict(infer(params, batch, config))
+        out = dict(pipeline_infer(params, batch, config))
         # pair 2 is the third sample of the first batch (batch size 3)
         if batch["query_rgb"].shape[0] == BATCH and len(calls) in (0, 1):
             v = np.array(out["valid"])
@@ -188,13 +198,13 @@ def test_synthetic_end_to_end_csv_summary_bins_and_failures(tmp_path):
         [s.to_json() for s in specs]
 
 
-def test_viewpoint_gap_preset(tmp_path):
+def test_viewpoint_gap_preset(tmp_path, pipeline_infer):
     # pair 0 (axis x, 20 deg) is made a constructed false-valid pose: valid, status ok, but
     # its rotation is 120 deg about z away from the reference's (>= 100 deg from the truth)
     calls = []
 
     def wrapped(params, batch, config):
-        out = dict(infer(params, batch, config))
+        out = dict(pipeline_infer(params, batch, config))
         if len(calls) < 2:                          # warm-up + timed call of batch 0
             T = np.array(out["T_query"])
             T[0] = batch["T_ref"][0]
@@ -266,12 +276,12 @@ def _write_bop(root, hw=HW):
     return {k: T for k, (T, _) in truth.items()}
 
 
-def test_bop_tree_run_and_stale_pair_list(tmp_path):
+def test_bop_tree_run_and_stale_pair_list(tmp_path, pipeline_infer):
     root = tmp_path / "tyol"
     truth = _write_bop(root)
     out = tmp_path / "out"
     doc = ev.run("bop", root=str(root), out=str(out), n_pairs=4, seed=3, config=CFG,
-                 batch_size=BATCH, progress=False, verbose=False,
+                 batch_size=BATCH, progress=False, verbose=False, infer_fn=pipeline_infer,
                  loader_kwargs={"obj_names": {1: "toy_box"}})
     assert doc["counts"]["attempted"] == 4 == doc["pair_stats"]["built"]
     jl = [json.loads(x) for x in open(out / "per_pair.jsonl")]
@@ -397,19 +407,23 @@ def test_bad_arguments_and_files(tmp_path):
         ev.read_bop_csv(str(c))
 
 
-def test_command_line(tmp_path):
-    import subprocess
+def test_command_line(tmp_path, pipeline_infer, monkeypatch, capsys):
+    import runpy
     import sys
     from pathlib import Path
 
+    # the script run as __main__ in this process (an interpreter start with JAX is ~3 s)
     script = Path(__file__).resolve().parents[1] / "scripts" / "evaluate.py"
-    r = subprocess.run([sys.executable, str(script), "--help"], capture_output=True,
-                       text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
+    monkeypatch.setattr(sys, "argv", [str(script), "--help"])
+    with pytest.raises(SystemExit) as e:
+        runpy.run_path(str(script), run_name="__main__")
+    assert e.value.code == 0
+    help_text = capsys.readouterr().out
     for flag in ("--dataset", "--root", "--pairs", "--depth", "--matcher", "--preset",
                  "--pair-list", "--depth-weights", "--scaler-ckpt", "--loftr-weights",
                  "--no-verify"):
-        assert flag in r.stdout
+        assert flag in help_text
+    monkeypatch.setattr(pipeline, "infer", pipeline_infer)       # what ev.main runs
     # batch 1: the command's default pose stage at batch 1 is the program of the CLI's and
     # the demo's single pairs (tests/test_cli.py, tests/test_demo.py), compiled once per run
     doc = ev.main(["--dataset", "synthetic", "--pairs", "2", "--seed", "5", "--size",

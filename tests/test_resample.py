@@ -16,6 +16,14 @@ cv2 = pytest.importorskip("cv2")
 
 jax.config.update("jax_default_matmul_precision", "highest")
 
+# Most parity tests call the resamplers jitted: one program per case instead of ~10 eager
+# ops, each compiled for its shape (the checks and the NumPy weights run at trace time, as
+# eagerly). test_bicubic_size_matches_torch stays eager: its align_corners=True cases run
+# the ops the False ones compiled (same shapes), where jitted they would be new programs.
+bicubic_scale_factor = jax.jit(rs.resize_bicubic_torch, static_argnames="scale_factor")
+bilinear_align_corners = jax.jit(rs.resize_bilinear_align_corners, static_argnums=1)
+cubic_cv2 = jax.jit(rs.resize_cubic_cv2, static_argnums=1)
+
 
 def _x(shape, seed=0):
     return np.random.default_rng(seed).standard_normal(shape).astype(np.float32)
@@ -37,7 +45,7 @@ def test_bicubic_scale_factor_matches_torch(grid):
     x = _x((2, 37, 37, 6))
     sf = ((grid[0] + 0.1) / 37, (grid[1] + 0.1) / 37)
     ref = _torch_nhwc(x, scale_factor=sf, mode="bicubic", antialias=False)
-    ours = rs.resize_bicubic_torch(jnp.asarray(x), scale_factor=sf)
+    ours = bicubic_scale_factor(x, scale_factor=sf)
     assert ours.shape == ref.shape == (2, *grid, 6)
     assert _rel(ours, ref) < 1e-6
     # the size-based map is a different function: the test can tell them apart
@@ -58,7 +66,7 @@ def test_bicubic_size_matches_torch(size, align_corners):
 def test_bilinear_align_corners_matches_torch(size):
     x = _x((2, 19, 25, 4), seed=2)
     ref = _torch_nhwc(x, size=size, mode="bilinear", align_corners=True)
-    ours = rs.resize_bilinear_align_corners(jnp.asarray(x), size)
+    ours = bilinear_align_corners(x, size)
     assert ours.shape == ref.shape
     assert _rel(ours, ref) < 1e-6
     # and it is not the half-pixel (align_corners=False) resize
@@ -73,11 +81,11 @@ def test_cubic_cv2_matches_opencv(src, size):
     float32 rounding; PyTorch's size-based bicubic (same kernel) differs by ~1e-5."""
     img = np.random.default_rng(3).random((*src, 3))
     ref = cv2.resize(img, (size[1], size[0]), interpolation=cv2.INTER_CUBIC)
-    ours = np.asarray(rs.resize_cubic_cv2(jnp.asarray(img, jnp.float32), size))
+    ours = np.asarray(cubic_cv2(img.astype(np.float32), size))
     assert ours.shape == ref.shape
     assert np.abs(ours - ref).max() < 2e-6
     # batched input gives the same per image
-    both = np.asarray(rs.resize_cubic_cv2(jnp.asarray(np.stack([img, img[::-1]]), jnp.float32), size))
+    both = np.asarray(cubic_cv2(np.stack([img, img[::-1]]).astype(np.float32), size))
     np.testing.assert_allclose(both[0], ours, atol=1e-6)
     np.testing.assert_allclose(both[1], cv2.resize(np.ascontiguousarray(img[::-1]), (size[1], size[0]),
                                                    interpolation=cv2.INTER_CUBIC), atol=2e-6)

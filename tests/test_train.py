@@ -11,6 +11,7 @@ import json
 import math
 import os
 import re
+import runpy
 import shutil
 import signal
 import subprocess
@@ -325,16 +326,18 @@ def _batch(hw, seed=0, b=2):
 def test_train_step_traces_once_per_shape(small_trainer):
     tr, trainable, frozen = small_trainer
     state = tr.init_state(trainable)
-    # shapes no other test of the shared trainer uses (its jit cache persists across tests)
+    # the shared trainer's jit cache persists across tests and (28, 42) is the other tests'
+    # shape (no third compile): counting starts after a first call at it; (14, 28) is new
+    state, _ = tr.train_step(state, frozen, tr.shard_batch(_batch((28, 42), 0), 2))
     n0 = tr.train_step._cache_size()
-    for s in range(3):
-        state, _ = tr.train_step(state, frozen, tr.shard_batch(_batch((26, 40), s), 2))
-    assert tr.train_step._cache_size() == n0 + 1
+    for s in range(1, 4):
+        state, _ = tr.train_step(state, frozen, tr.shard_batch(_batch((28, 42), s), 2))
+    assert tr.train_step._cache_size() == n0
     state, _ = tr.train_step(state, frozen, tr.shard_batch(_batch((14, 28)), 2))
-    assert tr.train_step._cache_size() == n0 + 2
-    state, _ = tr.train_step(state, frozen, tr.shard_batch(_batch((26, 40), 9), 2))
-    assert tr.train_step._cache_size() == n0 + 2
-    assert int(state["step"]) == 5
+    assert tr.train_step._cache_size() == n0 + 1
+    state, _ = tr.train_step(state, frozen, tr.shard_batch(_batch((28, 42), 9), 2))
+    assert tr.train_step._cache_size() == n0 + 1
+    assert int(state["step"]) == 6
 
 
 def test_nan_guard_skips_the_step(small_trainer):
@@ -650,13 +653,18 @@ def test_wrong_layout_names_the_missing_file(tmp_path):
               str(tmp_path / "out"), "--model", "tiny"])
 
 
-def test_script_help_lists_flags():
-    p = subprocess.run([sys.executable, str(REPO / "scripts" / "train.py"), "--help"],
-                       env=_subprocess_env(), capture_output=True, text=True, timeout=120)
-    assert p.returncode == 0, p.stderr
+def test_script_help_lists_flags(monkeypatch, capsys):
+    # the script run as __main__ in this process: a fresh interpreter would add only its
+    # start-up (~3 s of importing JAX) to what is tested here
+    script = str(REPO / "scripts" / "train.py")
+    monkeypatch.setattr(sys, "argv", [script, "--help"])
+    with pytest.raises(SystemExit) as exit_:
+        runpy.run_path(script, run_name="__main__")
+    assert exit_.value.code == 0
+    out = capsys.readouterr().out
     for flag in ("--weight-decay", "--warmup-epochs", "--grad-clip-norm", "--resume",
                  "--num-devices", "--distributed"):
-        assert flag in p.stdout
+        assert flag in out
 
 
 # ------------------------------------------------------------------ the real depth model

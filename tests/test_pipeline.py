@@ -7,17 +7,19 @@ import pytest
 
 from singref6d_jax import pipeline as pl
 from singref6d_jax.data.synthetic import make_pair
-from singref6d_jax.geometry import rotation_error, translation_error
 from singref6d_jax.models import depth_anything as dav2
 from singref6d_jax.models import singref_depth as sd
 from singref6d_jax.models.loftr import loftr
 from singref6d_jax.pipeline import PipelineConfig, encode_reference, infer
 from testing import configs
-from testing.problems import pair_batch as _batch
+from testing.problems import angle_deg, pair_batch as _batch
 
 TINY_DAV2 = configs.TINY_DAV2
 TINY_LOFTR = dataclasses.replace(configs.TINY_LOFTR, threshold=0.0)
 HW = (96, 128)
+# the default pipeline with oracle depth: its verified pose stage is the costliest program
+# of this file to compile and to run (~4 CPU-seconds a call on this 2-core machine)
+ORACLE = PipelineConfig(depth="oracle", matcher="sift", crop_size=128)
 
 
 @pytest.fixture(scope="module")
@@ -39,16 +41,36 @@ def learned():
     return params, cfg
 
 
-def test_oracle_sift_recovers_pose(pairs):
-    out = infer(None, _batch(pairs), PipelineConfig(depth="oracle", matcher="sift", crop_size=128))
+@pytest.fixture(scope="module")
+def oracle(pairs):
+    """The batch of the two pairs and ``ORACLE``'s result on it: one run that several tests
+    read (the tests check results on the host, in NumPy: indexing a device array runs an
+    eager op, a small program compiled per shape)."""
+    b = _batch(pairs)
+    return b, jax.device_get(infer(None, b, ORACLE))
+
+
+@pytest.fixture(scope="module")
+def learned_run(pairs, learned):
+    """The batch of the two pairs without depth, the learned pipeline's result on it (one run
+    that several tests read) and the programs compiled before and after it."""
+    params, cfg = learned
+    b = _batch(pairs, depth=False)
+    n0 = _program_counts()
+    out = jax.device_get(infer(params, b, cfg))
+    return b, out, n0, _program_counts()
+
+
+def test_oracle_sift_recovers_pose(pairs, oracle):
+    out = oracle[1]
     assert out["T_query"].shape == (2, 4, 4) and out["valid"].all()
     gt = np.stack([p.query.T_m2c for p in pairs])
-    assert np.all(np.rad2deg(np.asarray(rotation_error(out["T_query"], gt))) < 3.0)
-    assert np.all(np.asarray(translation_error(out["T_query"], gt)) < 0.01)
+    assert np.all(angle_deg(out["T_query"], gt) < 3.0)
+    assert np.all(np.linalg.norm(out["T_query"][:, :3, 3] - gt[:, :3, 3], axis=-1) < 0.01)
     # matches are reported in full-image pixels and lie in the masks
     m = out["matches"]
     for b in range(2):
-        k0 = np.round(np.asarray(m.kpts0[b])[np.asarray(m.valid[b])]).astype(int)
+        k0 = np.round(m.kpts0[b][m.valid[b]]).astype(int)
         assert pairs[b].query.mask[k0[:, 1], k0[:, 0]].mean() > 0.95
 
 
@@ -58,65 +80,60 @@ def _program_counts():
                      pl._pose_jit._cache_size()])
 
 
-def test_learned_loftr_compiles_once_per_shape_and_never_nan(pairs, learned):
+def test_learned_loftr_compiles_once_per_shape_and_never_nan(pairs, learned, learned_run):
     params, cfg = learned
-    b = _batch(pairs, depth=False)
-    n0 = _program_counts()
-    out = infer(params, b, cfg)
-    n1 = _program_counts()
+    b, out, n0, n1 = learned_run
     out2 = infer(params, {**b, "key": jax.random.PRNGKey(0)}, cfg)
     # at most one program per stage (none where an earlier test compiled it): the query and
     # the reference, of one frame size, run one encoding program; a second call none
     assert np.all(n1 - n0 <= 1) and np.array_equal(_program_counts(), n1)
     assert out["depth_query"].shape == (2, 64, 64) and out["matches"].kpts0.shape == (2, 64, 2)
-    assert np.all(np.isfinite(np.asarray(out["T_query"])))
-    dq = np.asarray(out["depth_query"])            # 0 only where the crop leaves the image
+    assert np.all(np.isfinite(out["T_query"]))
+    dq = out["depth_query"]                        # 0 only where the crop leaves the image
     inside = _crop_of(np.ones(b["query_rgb"].shape[:3], np.float32), b, "query", cfg) > 0
     assert np.all(dq[inside] > 0) and np.all(dq[~inside] == 0) and inside.mean() > 0.5
-    np.testing.assert_array_equal(np.asarray(out["T_query"]), np.asarray(out2["T_query"]))
-    v = np.asarray(out["matches"].valid)
+    np.testing.assert_array_equal(out["T_query"], np.asarray(out2["T_query"]))
+    v = out["matches"].valid
     assert v.any()                                       # threshold 0: random weights match
     for i in range(2):                                   # every match inside both masks
-        k0 = np.round(np.asarray(out["matches"].kpts0[i])[v[i]]).astype(int)
-        k1 = np.round(np.asarray(out["matches"].kpts1[i])[v[i]]).astype(int)
+        k0 = np.round(out["matches"].kpts0[i][v[i]]).astype(int)
+        k1 = np.round(out["matches"].kpts1[i][v[i]]).astype(int)
         assert pairs[i].query.mask[k0[:, 1], k0[:, 0]].all()
         assert pairs[i].ref.mask[k1[:, 1], k1[:, 0]].all()
 
 
-def test_reference_cache_equals_uncached(pairs, learned):
+def test_reference_cache_equals_uncached(pairs, learned, learned_run):
     params, cfg = learned
-    b = _batch(pairs, depth=False)
-    full = infer(params, b, cfg)
+    b, full = learned_run[:2]
     q = {k: v for k, v in b.items() if not k.startswith("ref_") and k != "K_ref"}
     refs = {k: b[k] for k in ("ref_rgb", "ref_mask", "K_ref")}
-    cached = infer(params, q, cfg, ref_cache=encode_reference(params, refs, cfg))
+    two = encode_reference(params, refs, cfg)
+    cached = jax.device_get(infer(params, q, cfg, ref_cache=two))
     keys = ("T_query", "T_q2r", "valid", "num_inliers", "inliers", "depth_query", "depth_ref")
     for k in keys:                                        # exactly equal
-        np.testing.assert_array_equal(np.asarray(cached[k]), np.asarray(full[k]), err_msg=k)
+        np.testing.assert_array_equal(cached[k], full[k], err_msg=k)
     for a, c in zip(full["matches"], cached["matches"]):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+        np.testing.assert_array_equal(a, c)
     # one reference (a batch-1 cache: pair 0's) serving both queries; it is broadcast
-    # outside the jit, so this runs the uncached batch's program: no compile, the same bits
-    two = encode_reference(params, refs, cfg)
-    one = jax.tree_util.tree_map(lambda a: a[:1], two)
+    # outside the jit, so this runs the uncached batch's program: no compile, the same bits.
+    # (sliced on the host: slicing a device array runs an eager op compiled per array shape)
+    one = jax.tree_util.tree_map(lambda a: jax.device_put(np.asarray(a)[:1]), two)
     same = _batch([pairs[0], pairs[0]], depth=False)
     qs = {k: v for k, v in same.items() if not k.startswith("ref_") and k != "K_ref"}
     n = _program_counts()
-    served = infer(params, qs, cfg, ref_cache=one)
+    served = jax.device_get(infer(params, qs, cfg, ref_cache=one))
     assert np.array_equal(_program_counts(), n)
     for k in ("depth_ref", "T_query", "valid", "confidence"):
         for i in range(2):
-            np.testing.assert_array_equal(np.asarray(served[k][i]), np.asarray(full[k][0]),
-                                          err_msg=f"{k}[{i}]")
+            np.testing.assert_array_equal(served[k][i], full[k][0], err_msg=f"{k}[{i}]")
     # batch 2 cannot serve 3
     q3 = {k: (np.concatenate([v, v[:1]]) if k != "key" else v) for k, v in qs.items()}
     with pytest.raises(ValueError, match="ref_cache: got batch 2, expected 1 or 3"):
         infer(params, q3, cfg, ref_cache=two)
 
 
-def test_bad_input_and_invalid_pairs(pairs, learned):
-    cfg = PipelineConfig(depth="oracle", matcher="sift", crop_size=128)
-    b = _batch(pairs)
+def test_bad_input_and_invalid_pairs(learned, learned_run, oracle):
+    cfg, b = ORACLE, oracle[0]
     with pytest.raises(ValueError, match="query_mask"):
         infer(None, {k: v for k, v in b.items() if k != "query_mask"}, cfg)
     with pytest.raises(ValueError, match="ref_rgb.*batch"):
@@ -134,16 +151,16 @@ def test_bad_input_and_invalid_pairs(pairs, learned):
     qm[0] = False
     qd = b["query_depth"].copy()
     qd[1] = np.nan
-    out = infer(None, {**b, "query_mask": qm, "query_depth": qd}, cfg)
-    assert not np.asarray(out["valid"]).any()
+    out = jax.device_get(infer(None, {**b, "query_mask": qm, "query_depth": qd}, cfg))
+    assert not out["valid"].any()
     from singref6d_jax.status import status_names
     assert status_names(out["status"]) == ["empty_mask", "no_depth_at_matches"]
-    assert int(np.asarray(out["matches"].valid)[1].sum()) >= 3    # matches, but no depth
-    assert np.all(np.isfinite(np.asarray(out["T_query"])))
-    np.testing.assert_array_equal(np.asarray(out["T_query"]), b["T_ref"])
+    assert int(out["matches"].valid[1].sum()) >= 3    # matches, but no depth
+    assert np.all(np.isfinite(out["T_query"]))
+    np.testing.assert_array_equal(out["T_query"], b["T_ref"])
     params, lcfg = learned
-    out = infer(params, {**_batch(pairs, depth=False), "query_mask": qm}, lcfg)
-    assert not bool(out["valid"][0]) and np.all(np.isfinite(np.asarray(out["T_query"])))
+    out = jax.device_get(infer(params, {**learned_run[0], "query_mask": qm}, lcfg))
+    assert not bool(out["valid"][0]) and np.all(np.isfinite(out["T_query"]))
 
 
 def _crop_of(full, b, side, cfg):
@@ -157,22 +174,21 @@ def _crop_of(full, b, side, cfg):
                      for i in range(len(full))])
 
 
-def test_learned_depth_runs_on_the_full_frame_then_crops(pairs, learned):
+def test_learned_depth_runs_on_the_full_frame_then_crops(learned, learned_run):
     """Depth is predicted on the whole frame (the paper's order) and then cropped: the crop
     depth equals cropping ``predict_depth`` of the full frame (to float32 rounding: the two
     are separately compiled programs), and it changes when pixels outside the crop change
     (the model sees the context; by far more than the rounding)."""
     params, cfg = learned
-    b = _batch(pairs, depth=False)
-    out = infer(params, b, cfg)
+    b, out = learned_run[:2]
     dp = {"depth": params["depth"], "scaler": params["scaler"]}
     for side in ("query", "ref"):
         full = np.asarray(sd.predict_depth(dp, cfg.depth_model, b[f"{side}_rgb"]))
-        np.testing.assert_allclose(np.asarray(out[f"depth_{side}"]),
-                                   _crop_of(full, b, side, cfg), rtol=2e-6, atol=0, err_msg=side)
+        np.testing.assert_allclose(out[f"depth_{side}"], _crop_of(full, b, side, cfg),
+                                   rtol=2e-6, atol=0, err_msg=side)
     # repaint everything outside the query crop box: the crop's pixels are unchanged, its
     # depth is not
-    box = np.asarray(out["box_query"])
+    box = out["box_query"]
     rgb = b["query_rgb"].copy()
     H, W = rgb.shape[1:3]
     vv, uu = np.mgrid[0:H, 0:W]
@@ -182,38 +198,36 @@ def test_learned_depth_runs_on_the_full_frame_then_crops(pairs, learned):
             | (vv > np.ceil(y1) + 1)
         assert outside.any()
         rgb[i][outside] = 255 - rgb[i][outside]
-    out2 = infer(params, {**b, "query_rgb": rgb}, cfg)
-    np.testing.assert_array_equal(np.asarray(out2["box_query"]), box)
-    d1, d2 = np.asarray(out["depth_query"]), np.asarray(out2["depth_query"])
+    out2 = jax.device_get(infer(params, {**b, "query_rgb": rgb}, cfg))
+    np.testing.assert_array_equal(out2["box_query"], box)
+    d1, d2 = out["depth_query"], out2["depth_query"]
     assert np.abs(d1 - d2).max() > 1e-4 * np.abs(d1).max()
-    np.testing.assert_array_equal(np.asarray(out2["depth_ref"]), np.asarray(out["depth_ref"]))
+    np.testing.assert_array_equal(out2["depth_ref"], out["depth_ref"])
 
 
-def test_training_and_inference_share_the_depth_preprocessing(pairs, learned):
+def test_training_and_inference_share_the_depth_preprocessing(learned, learned_run):
     """scripts/train.py's model (``train.singref_model``) and infer compute the same full-frame
     depth: one preprocessing function, not two."""
     from singref6d_jax import train
 
     params, cfg = learned
-    b = _batch(pairs, depth=False)
+    b, out = learned_run[:2]
     spec = train.singref_model(cfg.depth_model, jax.random.PRNGKey(0),
                                depth_params=params["depth"])
     spec_params = {**spec.params, "scaler": params["scaler"]}
     full = np.asarray(spec.apply(spec_params, b["query_rgb"]))
     assert full.shape == b["query_rgb"].shape[:3]
-    out = infer(params, b, cfg)
-    np.testing.assert_allclose(np.asarray(out["depth_query"]), _crop_of(full, b, "query", cfg),
+    np.testing.assert_allclose(out["depth_query"], _crop_of(full, b, "query", cfg),
                                rtol=2e-6, atol=0)          # two programs: float32 rounding
 
 
-def test_query_and_reference_of_different_sizes_compile_once(pairs, learned):
+def test_query_and_reference_of_different_sizes_compile_once(learned, learned_run):
     """Query and reference frames may differ in size. Each side is encoded by the program of
     its frame shape into crop-sized features, so matching and pose are the programs of the
     crop size whatever the frames': a new reference size compiles one reference encoding and
     nothing else."""
     params, cfg = learned
-    b = _batch(pairs, depth=False)                      # 96 x 128 query and reference
-    infer(params, b, cfg)                               # (compiled by the tests above)
+    b = dict(learned_run[0])    # 96 x 128 query and reference, whose programs learned_run ran
     r = [make_pair("box", angle_deg=20, hw=(80, 112), distance=0.25, seed=s) for s in (3, 4)]
     rb = _batch(r, depth=False)
     b.update({k: rb[k] for k in ("ref_rgb", "ref_mask", "K_ref", "T_ref")})
@@ -227,20 +241,18 @@ def test_query_and_reference_of_different_sizes_compile_once(pairs, learned):
     assert np.all(np.isfinite(np.asarray(out["T_query"])))
 
 
-def test_threshold_and_pose_stage_changes_reuse_compiled_programs(pairs):
+def test_threshold_and_pose_stage_changes_reuse_compiled_programs(oracle):
     """Pipelines that differ only in the verification's acceptance thresholds run one
     compiled pose program (the thresholds are passed as values), and the thresholds take
     effect; pipelines that differ only in their pose stage share the encoding programs."""
     from singref6d_jax.pose import RansacConfig
     from singref6d_jax.status import status_names
 
-    cfg = PipelineConfig(depth="oracle", matcher="sift", crop_size=128)
-    b = _batch(pairs)
-    base = infer(None, b, cfg)            # compiled by test_oracle_sift_recovers_pose first
+    cfg, (b, base) = ORACLE, oracle       # the fixture compiled the pose program
     n_pose, n_enc = pl._pose_jit._cache_size(), pl._encode_jit._cache_size()
     strict = infer(None, b, cfg.replace(verify=dataclasses.replace(cfg.verify, min_score=0.99)))
     assert pl._pose_jit._cache_size() == n_pose and pl._encode_jit._cache_size() == n_enc
-    assert np.asarray(base["valid"]).all() and not np.asarray(strict["valid"]).any()
+    assert base["valid"].all() and not np.asarray(strict["valid"]).any()
     assert status_names(strict["status"]) == ["rejected_by_verification"] * 2
     refs = {k: b[k] for k in ("ref_rgb", "ref_mask", "K_ref", "ref_depth")}
     other = cfg.replace(verify=None, ransac=RansacConfig(num_hypotheses=64),
@@ -287,23 +299,22 @@ def test_non_rigid_T_ref_and_bad_intrinsics_are_errors(pairs, learned):
             infer(params, {**q, "T_ref": T}, lcfg, ref_cache=cache)
 
 
-def test_every_pair_has_a_status_and_a_confidence(pairs):
+def test_every_pair_has_a_status_and_a_confidence(oracle):
     from singref6d_jax.status import EMPTY_MASK, OK, status_names
 
-    cfg = PipelineConfig(depth="oracle", matcher="sift", crop_size=128)
-    b = _batch(pairs)
+    cfg, b = ORACLE, oracle[0]
     qm = b["query_mask"].copy()
     qm[1] = False
-    out = infer(None, {**b, "query_mask": qm}, cfg)
-    st, conf = np.asarray(out["status"]), np.asarray(out["confidence"])
+    out = jax.device_get(infer(None, {**b, "query_mask": qm}, cfg))
+    st, conf = out["status"], out["confidence"]
     assert st.dtype == np.int32 and st.tolist() == [OK, EMPTY_MASK]
     assert status_names(st) == ["ok", "empty_mask"]
-    np.testing.assert_array_equal(np.asarray(out["valid"]), st == OK)
+    np.testing.assert_array_equal(out["valid"], st == OK)
     assert 0.2 < conf[0] <= 1.0 and conf[1] == 0.0
     # mirrored depth on the query: the matches are the same, their 3-D points are not rigid
     mir = {**b, "query_depth": b["query_depth"][:, :, ::-1].copy()}
-    out = infer(None, mir, cfg)
-    assert not np.asarray(out["valid"]).any()
+    out = jax.device_get(infer(None, mir, cfg))
+    assert not out["valid"].any()
     assert set(status_names(out["status"])) <= {"no_consensus", "degenerate_inliers",
                                                 "rejected_by_verification",
                                                 "no_depth_at_matches"}
@@ -328,20 +339,17 @@ def test_key_is_validated_with_a_clear_error(pairs, key, msg):
         infer(None, b, cfg)
 
 
-def test_typed_and_raw_keys_are_accepted(pairs):
-    cfg = PipelineConfig(depth="oracle", matcher="sift", crop_size=128)
-    b = _batch(pairs)
+def test_typed_and_raw_keys_are_accepted(pairs, oracle):
+    cfg, (b, raw) = ORACLE, oracle        # raw: the batch's key, PRNGKey(0)
     for key in (jax.random.key(0), np.asarray(jax.random.PRNGKey(0)), None):
         assert pl.validate_batch({**b, "key": key}, cfg)["key"] is key
     # a typed key runs the whole pipeline to a valid pose, with the program of the raw key
-    # of the same bits (test_oracle_sift_recovers_pose compiles it when run first) and the
-    # same result
-    raw = infer(None, b, cfg)
+    # of the same bits (the fixture compiled it) and the same result
     n = pl._pose_jit._cache_size()
-    out = infer(None, {**b, "key": jax.random.key(0)}, cfg)
+    out = jax.device_get(infer(None, {**b, "key": jax.random.key(0)}, cfg))
     assert pl._pose_jit._cache_size() == n
     for k in ("T_query", "status", "confidence"):
-        np.testing.assert_array_equal(np.asarray(out[k]), np.asarray(raw[k]), err_msg=k)
-    assert np.asarray(out["valid"]).all()
+        np.testing.assert_array_equal(out[k], raw[k], err_msg=k)
+    assert out["valid"].all()
     gt = np.stack([p.query.T_m2c for p in pairs])
-    assert np.all(np.rad2deg(np.asarray(rotation_error(out["T_query"], gt))) < 3.0)
+    assert np.all(angle_deg(out["T_query"], gt) < 3.0)

@@ -192,10 +192,12 @@ def test_scaled_depth_bf16_deviation_within_autocast(dav2, dav2_outputs):
     _, params, cfg = dav2
     dcfg = sd.SingRefDepthConfig(depth=cfg)
     p = sd.init(jax.random.key(0), dcfg, depth_params=params)
-    # perturbed in NumPy: an eager jax.random draw per leaf shape compiles a program each
+    # perturbed in NumPy: an eager jax.random draw or add per leaf shape compiles a program
+    # each
     rng = np.random.default_rng(1)
     p["scaler"] = jax.tree_util.tree_map(
-        lambda l: l + np.float32(0.05) * rng.standard_normal(l.shape, np.float32), p["scaler"])
+        lambda l: np.asarray(l) + np.float32(0.05) * rng.standard_normal(l.shape, np.float32),
+        p["scaler"])
     x, t32, tbf, _ = dav2_outputs
     x = jnp.asarray(x)
     bcfg = dcfg.replace(depth=cfg.replace(dtype="bfloat16"))
@@ -224,10 +226,14 @@ def _coarse_pairs_kornia(model, g0, g1):
 
 
 def _coarse_pairs_ours(params, cfg, g0, g1):
-    _, d = jax.jit(lambda p, a, b: lf.apply(p, cfg, a, b, diagnostics=True))(params, g0, g1)
-    v = np.asarray(d["coarse_valid"][0])
-    return {(int(i), int(j)) for i, j in zip(np.asarray(d["i_ids"][0])[v],
-                                             np.asarray(d["j_ids"][0])[v])}
+    def coarse(p, a, b):
+        # only the coarse slots leave the program: the fine stage after them is dead code,
+        # neither lowered, compiled nor run
+        d = lf.apply(p, cfg, a, b, diagnostics=True)[1]
+        return d["i_ids"][0], d["j_ids"][0], d["coarse_valid"][0]
+
+    i_ids, j_ids, v = (np.asarray(t) for t in jax.jit(coarse)(params, g0, g1))
+    return {(int(i), int(j)) for i, j in zip(i_ids[v], j_ids[v])}
 
 
 def _iou(a, b):
@@ -261,8 +267,8 @@ def loftr_coarse(loftr_pair):
     """kornia's coarse match sets in float32 and under bf16 autocast, and ours in float32,
     computed once for every CPU strategy."""
     km, params, cfg, a, b = loftr_pair
-    # no fine buckets: one fine-stage branch instead of three in each compiled program (the
-    # coarse matches are selected before the fine stage, so they are the same)
+    # no fine buckets: one fine-stage branch to trace instead of three (the coarse matches
+    # are selected before the fine stage, so they are the same)
     cfg = dataclasses.replace(cfg, threshold=0.0, depth_fusion="none", fine_buckets=())
     ta = torch.from_numpy(a[None, None].astype(np.float32) / 255.0)
     tb = torch.from_numpy(b[None, None].astype(np.float32) / 255.0)
@@ -311,7 +317,7 @@ def test_fused_gpu_attention_equals_the_cpu_path(monkeypatch):
     from singref6d_jax.models import dinov2
     cfg = TINY_DAV2
     p = da.init(jax.random.key(0), cfg)
-    x = jax.random.normal(jax.random.key(1), (2, 56, 84, 3))
+    x = np.random.default_rng(1).standard_normal((2, 56, 84, 3), np.float32)  # not an eager draw
     for dt in ("float32", "bfloat16"):
         c = cfg.replace(dtype=dt, attn_q_chunk=7)
         chunked = np.asarray(jax.jit(lambda p, x: da.apply(p, c, x))(p, x))

@@ -197,9 +197,19 @@ def _init_scaler(key, cfg: SingRefDepthConfig) -> dict:
 _init_scaler_jit = jax.jit(_init_scaler, static_argnames=("cfg",))
 
 
+def _init_scaler_params(key, cfg: SingRefDepthConfig) -> dict:
+    """:func:`_init_scaler`, compiled once per scaler architecture: the program reads only
+    the DAv2 fusion width, the scaler config and the two switches, so configs that differ
+    elsewhere (the DAv2 encoder, head, dtype, the prior) share it."""
+    arch = SingRefDepthConfig(depth=dav2.DepthAnythingConfig(features=cfg.depth.features),
+                              scaler=cfg.scaler, use_token_scaler=cfg.use_token_scaler,
+                              use_dynamic_scale=cfg.use_dynamic_scale)
+    return _init_scaler_jit(key, arch)
+
+
 def _init_all(key, cfg: SingRefDepthConfig) -> dict:
     k_depth, k_scaler = jax.random.split(key)
-    return {"depth": dav2.init(k_depth, cfg.depth), "scaler": _init_scaler_jit(k_scaler, cfg)}
+    return {"depth": dav2.init(k_depth, cfg.depth), "scaler": _init_scaler_params(k_scaler, cfg)}
 
 
 def init(key: jax.Array, cfg: SingRefDepthConfig, depth_params: Optional[Mapping] = None) -> dict:
@@ -222,7 +232,7 @@ def init(key: jax.Array, cfg: SingRefDepthConfig, depth_params: Optional[Mapping
         return _init_all(key, cfg)
     check_exact_keys(dav2.param_shapes(cfg.depth), shape_tree(depth_params), "depth_params")
     _, k_scaler = jax.random.split(key)
-    return {"depth": plain_tree(depth_params), "scaler": _init_scaler_jit(k_scaler, cfg)}
+    return {"depth": plain_tree(depth_params), "scaler": _init_scaler_params(k_scaler, cfg)}
 
 
 def _check_params(params, cfg):

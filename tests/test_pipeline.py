@@ -29,7 +29,9 @@ def pairs():
 
 @pytest.fixture(scope="module")
 def learned():
-    mcfg = sd.SingRefDepthConfig(depth=TINY_DAV2)
+    # the narrow scalers of the other small-model tests: zero-initialised, they are the
+    # identity whatever their width, and narrow ones compile and run in a fraction of the time
+    mcfg = sd.SingRefDepthConfig(depth=TINY_DAV2, scaler=configs.TINY_SCALER)
     p = sd.init(jax.random.PRNGKey(0), mcfg)
     params = {"depth": p["depth"], "scaler": p["scaler"],
               "matcher": loftr.init(jax.random.PRNGKey(1), TINY_LOFTR)}

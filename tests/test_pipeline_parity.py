@@ -37,6 +37,7 @@ import pytest
 
 from singref6d_jax.convert.depth import convert_state_dict as convert_dav2
 from singref6d_jax.convert.loftr import convert_state_dict as convert_loftr
+from testing.configs import TINY_SCALER
 from testing.references import (composed_reference, kornia_loftr,
                                               kornia_loftr_config, official_dav2)
 from singref6d_jax.models import singref_depth as sd
@@ -100,7 +101,8 @@ def run():
     loftr_ref = kornia_loftr(kornia_loftr_config(small=True, thr=0.0), seed=7)
     dparams, dcfg = convert_dav2(dav2_ref.state_dict(), num_heads=2, layer_idx=[0, 1, 2, 3],
                                  metric=True, max_depth=MAX_DEPTH)
-    mcfg = sd.SingRefDepthConfig(depth=dcfg.replace(input_size=INPUT_SIZE))
+    # narrow scalers (testing.configs): at init they are the identity whatever their width
+    mcfg = sd.SingRefDepthConfig(depth=dcfg.replace(input_size=INPUT_SIZE), scaler=TINY_SCALER)
     depth_params = sd.init(jax.random.PRNGKey(0), mcfg, depth_params=dparams)  # scalers at init
     lcfg = loftr.LoFTRConfig(initial_dim=32, block_dims=(32, 48, 64), threshold=0.0,
                              num_slots=256, depth_fusion="add", winograd=False)

@@ -49,13 +49,20 @@ def _enable_compilation_cache():
         print(f"note: persistent compilation cache unavailable ({e})", file=sys.stderr)
 
 
+def _existing(path, what: str) -> Path:
+    """``path`` as a ``Path``; ``FileNotFoundError("<what> not found: <path>")`` if it does
+    not exist."""
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"{what} not found: {p}")
+    return p
+
+
 def read_rgb(path) -> np.ndarray:
     """uint8 RGB ``[H, W, 3]`` from an image file."""
     import cv2
 
-    p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"image not found: {p}")
+    p = _existing(path, "image")
     img = cv2.imread(str(p), cv2.IMREAD_COLOR)
     if img is None:
         raise ValueError(f"{p}: could not be decoded as an image")
@@ -66,9 +73,7 @@ def read_mask(path, hw) -> np.ndarray:
     """bool ``[H, W]`` from a mask PNG (non-zero = object)."""
     import cv2
 
-    p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"mask not found: {p}")
+    p = _existing(path, "mask")
     m = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     if m is None:
         raise ValueError(f"{p}: could not be decoded as an image")
@@ -84,9 +89,7 @@ def read_depth(path, hw, depth_scale: float = 0.001) -> np.ndarray:
     metres; 0.001 for millimetres)."""
     import cv2
 
-    p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"depth not found: {p}")
+    p = _existing(path, "depth")
     if p.suffix == ".npy":
         d = np.load(p, allow_pickle=False).astype(np.float32)
     else:
@@ -120,11 +123,17 @@ camera's depth_scale / 1000 (else 0.001, i.e. millimetres)."""
 _BOP_CAM_FIELDS = "cam_K (9 numbers row-major) and optionally depth_scale (mm per unit)"
 
 
-def _load_json_file(path, flag: str):
+def _json_file(path, flag: str) -> Path:
+    """``path`` as a ``Path``; ``FileNotFoundError`` naming ``flag`` unless it is a file."""
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{flag} {p}: file not found" if not p.is_dir() else
                                 f"{flag} {p}: is a directory, expected a JSON file")
+    return p
+
+
+def _load_json_file(path, flag: str):
+    p = _json_file(path, flag)
     try:
         return p, json.loads(p.read_text())
     except json.JSONDecodeError as e:
@@ -388,6 +397,23 @@ def _depth_scale(flag_value, from_camera, side: str, cam_file) -> float:
     return float(flag_value)
 
 
+# what each file of a pair is, for the readers' not-found errors (the rest are JSON files)
+_PAIR_FILE_KINDS = {"query": "image", "ref": "image", "query_mask": "mask", "ref_mask": "mask",
+                    "query_depth": "depth", "ref_depth": "depth"}
+
+
+def _check_pair_files(items) -> None:
+    """Every file the pairs name exists (the readers' errors, raised before JAX is imported
+    or any weights are loaded, so that a typo in a list's last pair costs no run)."""
+    for item in items:
+        for k in PAIR_FILES:
+            if item.get(k):
+                if k in _PAIR_FILE_KINDS:
+                    _existing(item[k], _PAIR_FILE_KINDS[k])
+                else:
+                    _json_file(item[k], "--" + k.replace("_", "-"))
+
+
 def _pair_batch(item: dict, depth_scale, need_depth: bool) -> dict:
     for f in ("query", "ref", "query_mask", "ref_mask", "camera"):
         if not item.get(f):
@@ -456,11 +482,6 @@ def _viz_path(path, k: int, many: bool) -> Path:
 
 
 def _cmd_pose(args) -> int:
-    import jax
-    from tqdm import tqdm
-
-    from singref6d_jax.pipeline import infer
-
     flags = {k: getattr(args, k) for k in PAIR_FILES + PAIR_IDS}
     if args.list:
         items = [{**{k: v for k, v in flags.items() if v is not None and k in PAIR_IDS
@@ -473,8 +494,15 @@ def _cmd_pose(args) -> int:
             raise ValueError("pose: missing " + ", ".join("--" + m.replace("_", "-") for m in missing)
                              + " (or give --list FILE)")
         items = [flags]
-    if args.models_info:                      # fail before loading any weights
+    _check_pair_files(items)                  # fail before loading any weights
+    if args.models_info:
         read_models_info_box(args.models_info, _ids(items[0])["obj_id"])
+    _enable_compilation_cache()
+    import jax
+    from tqdm import tqdm
+
+    from singref6d_jax.pipeline import infer
+
     params, config = _pipeline(args)
     results = []
     for k, item in enumerate(tqdm(items, disable=len(items) < 2, desc="pairs")):
@@ -867,24 +895,23 @@ def _subparsers(p: argparse.ArgumentParser) -> dict:
 
 
 def main(argv=None) -> int:
-    from singref6d_jax.demo import run_demo_args
-    from singref6d_jax.weights import run_weights_args
-
     args = build_parser().parse_args(argv)
     if args.cmd == "weights":
+        from singref6d_jax.weights import run_weights_args
         try:
             return run_weights_args(args)
         except (ValueError, OSError) as e:
             print(f"singref6d weights: error: {e}", file=sys.stderr)
             return 2
-    _enable_compilation_cache()
     try:
         if args.cmd == "pose":
-            return _cmd_pose(args)
+            return _cmd_pose(args)            # JAX and its cache once the inputs are checked
+        _enable_compilation_cache()
         if args.cmd == "depth":
             return _cmd_depth(args)
         if args.cmd == "match":
             return _cmd_match(args)
+        from singref6d_jax.demo import run_demo_args
         run_demo_args(args)
         return 0
     except (ValueError, FileNotFoundError) as e:

@@ -109,6 +109,22 @@ def test_entry_point_exit_status_and_messages(files):
     assert "Traceback" not in r.stderr and r.stdout == ""
 
 
+def test_pose_list_checks_every_file_before_posing(files, run, monkeypatch):
+    """A list whose last pair names a missing file fails before any weights are loaded or any
+    pair is posed (nothing written), with the reader's error naming the file."""
+    d, _, fs = files
+    lst = d / "typo.json"
+    missing = str(d / "no_such_mask.png")
+    lst.write_text(json.dumps([fs[0], {**fs[1], "ref_mask": missing}]))
+    monkeypatch.setattr(cli, "_pipeline", lambda args: pytest.fail("weights loaded"))
+    r = run("pose", "--list", str(lst), "--out", str(d / "typo_out.json"))
+    assert r.returncode == 2 and not (d / "typo_out.json").exists()
+    assert f"singref6d pose: error: mask not found: {missing}" in r.stderr
+    lst.write_text(json.dumps([{**fs[0], "camera": str(d)}]))
+    r = run("pose", "--list", str(lst), "--out", str(d / "typo_out.json"))
+    assert r.returncode == 2 and f"--camera {d}: is a directory, expected a JSON file" in r.stderr
+
+
 _ERROR_NUMBER = re.compile(r"(error|err)\W*[-+]?\d|\d\s*(deg|°|mm)\b", re.I)
 
 

@@ -38,13 +38,16 @@ __all__ = ["main", "build_parser", "read_rgb", "read_mask", "read_depth", "read_
 
 
 def _enable_compilation_cache():
-    """JAX's persistent compilation cache, so repeated CLI runs don't recompile."""
+    """JAX's persistent compilation cache, so repeated CLI runs don't recompile: in
+    ``SINGREF6D_JAX_CACHE`` (default ``~/.cache/singref6d_jax/xla``), programs that compile in
+    0.5 s or more unless ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` says otherwise."""
     import jax
 
     path = os.environ.get("SINGREF6D_JAX_CACHE", os.path.expanduser("~/.cache/singref6d_jax/xla"))
     try:
         jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     except Exception as e:  # an old jax without the option: run uncached
         print(f"note: persistent compilation cache unavailable ({e})", file=sys.stderr)
 

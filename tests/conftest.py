@@ -12,9 +12,10 @@ belong here; subprocesses started by tests inherit them through the environment)
   the last bit of float32, never more, and every process of the run (workers, subprocesses)
   uses the same emitter, so programs compared bit for bit are compiled alike;
 * one persistent compilation cache for the whole session (``JAX_COMPILATION_CACHE_DIR``, and
-  ``SINGREF6D_JAX_CACHE`` for the CLI's own cache), a fresh folder removed at exit: a
-  subprocess (CLI, demo, training script) compiles what an earlier one already compiled
-  only once, and the tests never read or write the user's ``~/.cache``.
+  ``SINGREF6D_JAX_CACHE`` for the CLI's own cache), a fresh folder removed at exit, holding
+  every program however fast it compiled: a worker or a subprocess (CLI, demo, training
+  script) compiles what another process already compiled only once, and the tests never
+  read or write the user's ``~/.cache``.
 
 Set ``SINGREF6D_TEST_OPTIMIZE=1`` to run the suite with XLA's full optimisation and default
 emitters instead.
@@ -46,7 +47,10 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
     os.environ["SINGREF6D_JAX_CACHE"] = _cache
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+    # every program, the small ones too: the two workers and the subprocesses compile many
+    # of the same small programs (eager operations, the tiny models), and reading one back
+    # is cheaper than compiling it again (the suite: 257 s against 310 s with a 0.5 s floor)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import jax  # noqa: E402
 

@@ -8,9 +8,10 @@ belong here; subprocesses started by tests inherit them through the environment)
   faster -- the suite's models are tiny and compiling, not running, is most of its time;
 * ``XLA_FLAGS=--xla_cpu_use_fusion_emitters=false`` (added to the caller's flags): the CPU
   backend emits its fused loops with the older element-wise emitter, which compiles the
-  suite's programs about twice as fast; results may differ from the default emitter's in
-  the last bit of float32, never more, and every process of the run (workers, subprocesses)
-  uses the same emitter, so programs compared bit for bit are compiled alike;
+  suite's programs about twice as fast; its results can differ from the default emitter's
+  in the last bits of float32 (one ulp where measured), and every process of the run
+  (workers, subprocesses) uses the same emitter, so programs compared bit for bit are
+  compiled alike;
 * one persistent compilation cache for the whole session (``JAX_COMPILATION_CACHE_DIR``, and
   ``SINGREF6D_JAX_CACHE`` for the CLI's own cache), a fresh folder removed at exit, holding
   every program however fast it compiled: a worker or a subprocess (CLI, demo, training

@@ -62,8 +62,12 @@ def _resolve_converting(spec, kind: str):
     p = Path(str(spec)).expanduser()
     if p.suffix.lower() not in RAW_SUFFIXES or not p.is_file():
         return resolve_weights(spec, kind, what=what)
+    from singref6d_jax.checkpoint import CheckpointFileError
+
     try:
         return resolve_weights(spec, kind, what=what)
+    except CheckpointFileError:
+        raise                      # an unreadable file: converting it by hand cannot help
     except (ValueError, KeyError) as e:
         hint = _CONVERT_HINT[kind].format(src=p, out=p.with_suffix(".npz"))
         raise ValueError(f"{what}: {p}: could not be converted automatically ({e}); convert "

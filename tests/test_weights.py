@@ -273,3 +273,22 @@ def test_clear_errors(tmp_path):
             c = W.REGISTRY[f"dav2-metric-{ds}-{enc}"]
             assert c.options == {"encoder": enc, "metric": True, "max_depth": md}
     assert [n for n, c in W.REGISTRY.items() if c.options.get("temp_bug_fix")] == ["loftr-indoor-ds-new"]
+
+
+@pytest.mark.parametrize("name, kind", [("depth_anything_v2_vits.pth", "depth_weights"),
+                                        ("outdoor_ds.ckpt", "loftr_weights"),
+                                        ("model.safetensors", "depth_weights")])
+def test_corrupt_official_file_is_a_clear_error_naming_it(tmp_path, name, kind):
+    """Garbage bytes under an official file name: an error that names the file and says
+    what was expected (not a raw UnpicklingError / safetensors error), nothing cached."""
+    from singref6d_jax.checkpoint import CheckpointFileError
+    from singref6d_jax.convert.common import read_torch_state_dict
+
+    bad = tmp_path / name
+    bad.write_bytes(b"\x80\x04garbage, not a checkpoint" * 37)
+    with pytest.raises(CheckpointFileError) as e:
+        read_torch_state_dict(bad)
+    assert str(bad) in str(e.value) and "expected" in str(e.value)
+    with pytest.raises(CheckpointFileError) as e:
+        load_params(**{kind: str(bad)})
+    assert str(bad) in str(e.value)

@@ -29,6 +29,7 @@ STATUS_WHY = {
     "no_consensus": "no pose hypothesis gathers enough inliers",
     "degenerate_inliers": "the inliers lie on a line or a tiny patch",
     "rejected_by_verification": "the dense check (masks, depth, free space) rejected the pose",
+    "mask_too_small": "the query or reference mask is too small to carry a pose",
 }
 
 

@@ -13,7 +13,11 @@ pipeline order, so a failed pair tells the user where to look:
 ``no_consensus``           no hypothesis gathers enough inliers (count and fraction)
 ``degenerate_inliers``     the inliers lie on a line or a tiny patch (rotation unobservable)
 ``rejected_by_verification``  the dense check (masks, depth, free space) rejects the best pose
+``mask_too_small``         a mask has fewer pixels than ``PipelineConfig.min_mask_pixels``
+                           (too small an object to carry a pose; checked after ``empty_mask``)
 =========================  =====================================================================
+
+Codes are stable: a new code is appended, never inserted, so stored results keep their meaning.
 """
 
 from __future__ import annotations
@@ -21,7 +25,8 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["OK", "EMPTY_MASK", "CROP_OUTSIDE_IMAGE", "NO_DEPTH_AT_MATCHES", "TOO_FEW_MATCHES",
-           "NO_CONSENSUS", "DEGENERATE_INLIERS", "REJECTED_BY_VERIFICATION", "STATUS_NAMES",
+           "NO_CONSENSUS", "DEGENERATE_INLIERS", "REJECTED_BY_VERIFICATION", "MASK_TOO_SMALL",
+           "STATUS_NAMES",
            "status_name", "status_names"]
 
 OK = 0
@@ -32,10 +37,11 @@ TOO_FEW_MATCHES = 4
 NO_CONSENSUS = 5
 DEGENERATE_INLIERS = 6
 REJECTED_BY_VERIFICATION = 7
+MASK_TOO_SMALL = 8
 
 STATUS_NAMES = ("ok", "empty_mask", "crop_outside_image", "no_depth_at_matches",
                 "too_few_matches", "no_consensus", "degenerate_inliers",
-                "rejected_by_verification")
+                "rejected_by_verification", "mask_too_small")
 
 
 def status_name(code) -> str:

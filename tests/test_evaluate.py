@@ -677,3 +677,75 @@ def test_synthetic_meshes_are_kept_per_pair_set():
     q1, r1, _ = ev.render_spec(a.specs[0], HW, a.mesh("box"))
     q2, r2, _ = ev.render_spec(a.specs[0], HW)
     assert np.array_equal(q1.rgb, q2.rgb) and np.array_equal(r1.depth, r2.depth)
+
+
+# ---------------------------------------------------------------- depth-error model
+def test_depth_noise_reaches_infer_only_and_ceiling_is_recorded(tmp_path, pipeline_infer):
+    """``depth_noise``: the depth ``infer`` sees is the dataset's times the model's factors
+    (seeded per pair: the same with another batch size), the samples' depth (ground truth,
+    VSD test depth) is untouched, and every record holds its ceiling: the ground-truth
+    rotation with the translation the corrupted depths imply (the truth itself for exact
+    factors). The sweep preset runs every condition and tabulates them."""
+    from singref6d_jax.data.depth_noise import DEPTH_NOISE_CONDITIONS, corrupt_pair
+
+    specs = [_spec(0, "box", 20.0), _spec(1, "mug", 40.0, "x")]
+    plist = tmp_path / "specs.json"
+    ev.save_specs(str(plist), specs)
+    seen = []
+
+    def wrapped(params, batch, config):
+        seen.append({k: np.array(batch[k]) for k in ("query_depth", "ref_depth")})
+        return pipeline_infer(params, batch, config)
+
+    pairs = ev.open_pairs("synthetic", pair_list=str(plist), hw=HW)
+    clean = [(s.query_depth.copy(), s.ref_depth.copy()) for s in pairs]
+    noise = "scale=0.05,smooth=0.03,noise=0.002"
+    recs, _ = ev.evaluate_pairs(pairs, CFG, batch_size=BATCH, seed=3, progress=False,
+                                infer_fn=wrapped, depth_noise=noise)
+    from singref6d_jax.data.depth_noise import parse_depth_noise
+    m = parse_depth_noise(noise)
+    for i, s in enumerate(pairs):
+        qd, rd, fq, fr = corrupt_pair(m, *clean[i], seed=3, pair=s.index)
+        np.testing.assert_array_equal(seen[-1]["query_depth"][i], qd)
+        np.testing.assert_array_equal(seen[-1]["ref_depth"][i], rd)
+        assert not np.array_equal(qd, clean[i][0])
+        # the ground truth and the test depth are the dataset's
+        np.testing.assert_array_equal(s.query_depth, clean[i][0])
+        ce = recs[i]["ceiling"]
+        assert set(ce) >= {"vsd", "mssd", "mspd_640", "add_0.1d", "T"}
+        # the ceiling keeps the true rotation and moves the translation by about the scale
+        # error times the distance
+        Tc = np.asarray(ce["T"])
+        assert rotation_error_rad(Tc[:3, :3], s.T_gt[:3, :3]) < 1e-6
+        dt = np.linalg.norm(Tc[:3, 3] - s.T_gt[:3, 3])
+        assert 0.01 * 0.45 < dt < 0.2 * 0.45
+        exact = ev.ceiling_pose(s, np.ones_like(fq), np.ones_like(fr))
+        np.testing.assert_allclose(exact, s.T_gt, atol=1e-6)
+    # batch size 1: the same corrupted depths for every pair
+    seen.clear()
+    ev.evaluate_pairs(pairs, CFG, batch_size=1, seed=3, progress=False, infer_fn=wrapped,
+                      depth_noise=noise)
+    qd1, _, _, _ = corrupt_pair(m, *clean[1], seed=3, pair=1)
+    np.testing.assert_array_equal(seen[-1]["query_depth"][0], qd1)
+    s = ev.summarize_records(recs)
+    assert 0 <= s["ceiling"]["ar"] <= 1 and s["rot_recall_5"] <= s["rot_recall_15"] <= 1
+    # the sweep preset: one run per condition, each in its folder, and the table
+    doc = ev.run("synthetic", out=str(tmp_path / "sweep"), pair_list=str(plist),
+                 preset="depth-noise", config=CFG, hw=HW, batch_size=BATCH, progress=False,
+                 verbose=False, infer_fn=pipeline_infer)
+    assert list(doc["conditions"]) == list(DEPTH_NOISE_CONDITIONS)
+    assert doc["conditions"]["exact"]["depth_noise"] is None
+    assert "ceiling" not in doc["conditions"]["exact"]["overall"]
+    assert "ceiling" in doc["conditions"]["poor"]["overall"]
+    md = (tmp_path / "sweep" / "sweep.md").read_text()
+    for name in DEPTH_NOISE_CONDITIONS:
+        assert f"| {name} |" in md
+        assert (tmp_path / "sweep" / name / "summary.md").is_file()
+    summ = (tmp_path / "sweep" / "typical" / "summary.md").read_text()
+    assert "ceiling AR" in summ and "scale=0.03,smooth=0.03,noise=0.003" in summ
+    with pytest.raises(ValueError, match="depth_noise.*preset 'depth-noise'"):
+        ev.run("synthetic", out=str(tmp_path / "x"), pair_list=str(plist), preset="depth-noise",
+               depth_noise="typical", config=CFG, hw=HW, progress=False, verbose=False)
+    with pytest.raises(ValueError, match="--depth-noise"):
+        ev.main(["--dataset", "synthetic", "--pairs", "1", "--depth-noise", "blur=2",
+                 "--out", str(tmp_path / "y")])

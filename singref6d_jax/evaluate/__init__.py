@@ -83,20 +83,20 @@ from singref6d_jax.evaluate.cli import add_eval_args, main, pipeline_from_args
 from singref6d_jax.evaluate.io import (BOP_CSV_HEADER, bop_csv_filename, bop_method_name,
                                        image_times, jsonable, read_bop_csv, result_identity,
                                        write_bop_csv, write_json, write_per_pair)
-from singref6d_jax.evaluate.loop import evaluate_pairs, make_batches, run
+from singref6d_jax.evaluate.loop import SWEEP_PRESETS, evaluate_pairs, make_batches, run
 from singref6d_jax.evaluate.pairs import (DATASETS, PRESETS, VIEWPOINT_GAP_ANGLES,
                                           VIEWPOINT_GAP_AXES, DatasetPairs, EvalSample,
                                           SyntheticPairs, SyntheticPairSpec, load_specs,
                                           open_pairs, render_spec, save_specs, synthetic_specs,
                                           viewpoint_gap_specs)
-from singref6d_jax.evaluate.records import (FAILURE_STATUSES, FALSE_VALID_DEG, pair_record,
-                                            summarize_records, summarize_records_by,
-                                            sym_rotation_error)
+from singref6d_jax.evaluate.records import (FAILURE_STATUSES, FALSE_VALID_DEG, ceiling_pose,
+                                            pair_record, rotation_figures, summarize_records,
+                                            summarize_records_by, sym_rotation_error)
 from singref6d_jax.evaluate.report import (DEPTH_LABELS, MATCHER_LABELS, binned_table,
                                            failure_table, grouped_table, object_names,
                                            plot_recall_curves, plot_viewpoint_gap,
-                                           summary_markdown, summary_table,
-                                           viewpoint_gap_table)
+                                           rotation_table, summary_markdown, summary_table,
+                                           sweep_markdown, viewpoint_gap_table)
 
 __all__ = [
     "DATASETS", "PRESETS", "VIEWPOINT_GAP_ANGLES", "VIEWPOINT_GAP_AXES", "BOP_CSV_HEADER",
@@ -111,4 +111,6 @@ __all__ = [
     # named since the split into modules
     "FAILURE_STATUSES", "DEPTH_LABELS", "MATCHER_LABELS", "pair_record", "sym_rotation_error",
     "summary_markdown", "jsonable", "write_json",
+    # the depth-error model's evaluation (issue #29)
+    "SWEEP_PRESETS", "ceiling_pose", "rotation_figures", "rotation_table", "sweep_markdown",
 ]

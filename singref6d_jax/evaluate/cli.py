@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 from typing import Callable
 
-from singref6d_jax.evaluate.loop import run
+from singref6d_jax.evaluate.loop import SWEEP_PRESETS, run
 from singref6d_jax.evaluate.pairs import DATASETS, PRESETS
 
 __all__ = ["add_eval_args", "pipeline_from_args", "main"]
@@ -99,11 +99,23 @@ def add_eval_args(p):
                    help="refine learned depth with the dataset depth (paper's depth prior)")
     p.add_argument("--no-verify", action="store_true",
                    help="match-only RANSAC (the paper's pose stage): no dense verification")
+    p.add_argument("--depth-error", type=float, default=None,
+                   help="relative depth error the pose stage models (PipelineConfig."
+                   "depth_error; default: 0 for oracle depth, 0.03 for learned depth)")
     p.add_argument("--precision", default="float32", choices=("auto", "float32", "bfloat16"),
                    help="compute dtype of the learned networks (DAv2, token scalers, LoFTR): "
                    "float32 (default), bfloat16 (mixed precision) or auto (bf16 where the "
                    "hardware has native bf16); geometry and pose are float32 always")
-    p.add_argument("--preset", default=None, choices=PRESETS)
+    p.add_argument("--preset", default=None, choices=PRESETS + SWEEP_PRESETS, action="append",
+                   help="viewpoint-gap: the paper's viewpoint-gap pairs; depth-noise: run once "
+                   "per depth-error condition (exact, mild, typical, poor) into OUT/CONDITION "
+                   "and write OUT/sweep.md; both may be given")
+    p.add_argument("--depth-noise", default=None, metavar="SPEC",
+                   help="corrupt the depth the pose stage sees, as a monocular model errs: "
+                   "'scale=S,smooth=B,noise=N' (per-view scale error, opposite in the two "
+                   "views; smooth distortion amplitude; per-pixel noise; fractions of the "
+                   "depth) or exact / mild / typical / poor; seeded by --seed; ground truth "
+                   "and the VSD test depth untouched")
     p.add_argument("--angles", type=float, nargs="+", default=None,
                    help="viewpoint-gap angles in degrees (default 15 30 45 60 75 90 120 150)")
     p.add_argument("--gap-frame", default="world", choices=("world", "camera"),
@@ -144,6 +156,8 @@ def main(argv=None) -> dict:
                                         depth_prior=args.depth_prior)
     if args.no_verify:
         config = config.replace(verify=None)
+    if args.depth_error is not None:
+        config = config.replace(depth_error=args.depth_error)
     config = config.replace(precision=args.precision)
     lk = {}
     if args.split is not None:
@@ -168,4 +182,4 @@ def main(argv=None) -> dict:
                pair_list=args.pair_list, batch_size=args.batch_size, hw=tuple(args.size),
                angles=args.angles, gap_frame=args.gap_frame,
                min_visib_fract=args.min_visib_fract, loader_kwargs=lk,
-               progress=not args.no_progress)
+               progress=not args.no_progress, depth_noise=args.depth_noise)

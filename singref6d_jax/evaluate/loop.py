@@ -16,14 +16,18 @@ import numpy as np
 from singref6d_jax.evaluate.io import (bop_csv_filename, bop_method_name, image_times,
                                        jsonable, result_identity, write_bop_csv, write_json,
                                        write_per_pair)
-from singref6d_jax.evaluate.pairs import EvalSample, SyntheticPairs, _check_n, open_pairs
+from singref6d_jax.evaluate.pairs import (PRESETS, EvalSample, SyntheticPairs, _check_n,
+                                          open_pairs)
 from singref6d_jax.evaluate.records import (FAILURE_STATUSES, pair_record, summarize_records,
                                             summarize_records_by)
 from singref6d_jax.evaluate.report import (binned_table, object_names, plot_recall_curves,
                                            plot_viewpoint_gap, summary_markdown,
-                                           viewpoint_gap_table)
+                                           sweep_markdown, viewpoint_gap_table)
 
-__all__ = ["make_batches", "evaluate_pairs", "run"]
+__all__ = ["make_batches", "evaluate_pairs", "run", "SWEEP_PRESETS"]
+
+# presets that sweep evaluation conditions (the pair presets are :data:`.pairs.PRESETS`)
+SWEEP_PRESETS = ("depth-noise",)
 
 
 _BATCH_KEYS = ("query_rgb", "ref_rgb", "query_mask", "ref_mask", "K_query", "K_ref",
@@ -57,9 +61,28 @@ def make_batches(samples: Iterable[EvalSample], batch_size: int
         yield cur, _stack(cur, bs)
 
 
+def _corrupt(samples, batch: dict, noise, seed: int) -> list:
+    """Replace the batch's depths by ``noise``'s corruption of each sample's (padding copies
+    the last real pair); the samples keep the dataset's depth (the VSD test depth). Returns
+    each real sample's ``(factor_query, factor_ref)``."""
+    from singref6d_jax.data.depth_noise import corrupt_pair
+
+    factors = []
+    for i, s in enumerate(samples):
+        qd, rd, fq, fr = corrupt_pair(noise, s.query_depth, s.ref_depth, seed=seed,
+                                      pair=s.index)
+        batch["query_depth"][i], batch["ref_depth"][i] = qd, rd
+        factors.append((fq, fr))
+    n = len(samples)
+    batch["query_depth"][n:] = batch["query_depth"][n - 1]
+    batch["ref_depth"][n:] = batch["ref_depth"][n - 1]
+    return factors
+
+
 def evaluate_pairs(pairs, config, params=None, *, batch_size: int = 4, seed: int = 0,
                    progress: bool = True, desc: str = "evaluate",
-                   infer_fn: Callable | None = None) -> tuple[list[dict], dict]:
+                   infer_fn: Callable | None = None, depth_noise=None
+                   ) -> tuple[list[dict], dict]:
     """Run ``infer`` over every pair and compute its errors.
 
     Args:
@@ -71,6 +94,11 @@ def evaluate_pairs(pairs, config, params=None, *, batch_size: int = 4, seed: int
         for batch ``b``.
       progress: tqdm progress bar. infer_fn: replaces :func:`~singref6d_jax.pipeline.infer`
         (same signature), e.g. to wrap it.
+      depth_noise: ``None`` or a :class:`~singref6d_jax.data.depth_noise.DepthNoise` (or
+        its spec text): the depth ``infer`` sees is the dataset's corrupted by it (seeded
+        by ``seed`` and the pair index: the same errors whatever the batch size), while the
+        ground truth and the VSD test depth stay the dataset's; each record then holds its
+        ``ceiling`` (:func:`~.records.ceiling_pose`). Exact depth (all terms 0) is ``None``.
     Returns:
       ``(records, counts)``: one dict per attempted pair (identity, reference, geodesic,
       bin, valid, ``status`` (a :data:`~singref6d_jax.status.STATUS_NAMES` name),
@@ -92,6 +120,11 @@ def evaluate_pairs(pairs, config, params=None, *, batch_size: int = 4, seed: int
     if not isinstance(config, PipelineConfig):
         raise ValueError(f"config: got {type(config).__name__}, expected a PipelineConfig")
     infer_fn = infer if infer_fn is None else infer_fn
+    if depth_noise is not None:
+        from singref6d_jax.data.depth_noise import parse_depth_noise
+
+        depth_noise = parse_depth_noise(depth_noise)
+        depth_noise = None if depth_noise.exact else depth_noise
     root_key = jax.random.PRNGKey(int(seed))
     records: list[dict] = []
     counts = {"attempted": 0, "valid": 0, "failed": 0, "false_valid": 0,
@@ -102,6 +135,8 @@ def evaluate_pairs(pairs, config, params=None, *, batch_size: int = 4, seed: int
     try:
         for b, (samples, batch) in enumerate(make_batches(pairs, batch_size)):
             batch["key"] = jax.random.fold_in(root_key, b)
+            factors = (_corrupt(samples, batch, depth_noise, seed) if depth_noise is not None
+                       else [None] * len(samples))
             shp = (batch["query_rgb"].shape, batch["ref_rgb"].shape)
             if shp not in seen_shapes:
                 jax.block_until_ready(infer_fn(params, batch, config)["T_query"])
@@ -113,7 +148,7 @@ def evaluate_pairs(pairs, config, params=None, *, batch_size: int = 4, seed: int
             dt = (time.perf_counter() - t0) / len(samples)
             counts["batches"] += 1
             for i, s in enumerate(samples):
-                rec = pair_record(s, out, i, pairs.eval_model(s.obj_id), dt)
+                rec = pair_record(s, out, i, pairs.eval_model(s.obj_id), dt, factors[i])
                 records.append(rec)
                 counts["attempted"] += 1
                 counts["valid" if rec["valid"] else "failed"] += 1
@@ -150,15 +185,43 @@ def run(dataset: str = "synthetic", *, root: str | None = None, out: str = "outp
         hw: tuple[int, int] = (480, 640), angles: Sequence[float] | None = None,
         gap_frame: str = "world", min_visib_fract: float = 0.0,
         loader_kwargs: Mapping | None = None, progress: bool = True,
-        verbose: bool = True, infer_fn: Callable | None = None) -> dict:
+        verbose: bool = True, infer_fn: Callable | None = None, depth_noise=None) -> dict:
     """Evaluate one depth/matcher setting on a dataset and write every output (see
     :mod:`singref6d_jax.evaluate`). ``config=None`` means oracle depth + SIFT. The pair
     arguments are :func:`~singref6d_jax.evaluate.pairs.open_pairs`'s; ``batch_size``,
-    ``seed`` and ``infer_fn`` (replaces :func:`~singref6d_jax.pipeline.infer`) are
-    :func:`evaluate_pairs`'s. ``verbose`` prints ``summary.md``. Returns the summary
-    document written to ``summary.json`` (with ``files``: the paths written)."""
+    ``seed``, ``infer_fn`` (replaces :func:`~singref6d_jax.pipeline.infer`) and
+    ``depth_noise`` (the depth-error model applied to the depth ``infer`` sees) are
+    :func:`evaluate_pairs`'s. ``preset``: ``None``, a preset name or a sequence of them:
+    the pair preset ``"viewpoint-gap"`` and/or ``"depth-noise"``, which runs the evaluation
+    once per condition of
+    :data:`~singref6d_jax.data.depth_noise.DEPTH_NOISE_CONDITIONS` (exact, mild, typical,
+    poor) into ``out/CONDITION/`` and writes ``out/sweep.md`` / ``out/sweep.json``.
+    ``verbose`` prints ``summary.md``. Returns the summary document written to
+    ``summary.json`` (with ``files``: the paths written; for the sweep, the sweep document
+    with each condition's summary under ``conditions``)."""
+    from singref6d_jax.data.depth_noise import parse_depth_noise
     from singref6d_jax.pipeline import PipelineConfig
 
+    presets = (() if preset is None else (preset,) if isinstance(preset, str)
+               else tuple(dict.fromkeys(preset)))
+    for p in presets:
+        if p not in PRESETS + SWEEP_PRESETS:
+            raise ValueError(f"preset: got {p!r}, expected one of {PRESETS + SWEEP_PRESETS}")
+    pair_presets = [p for p in presets if p in PRESETS]
+    if len(pair_presets) > 1:
+        raise ValueError(f"preset: got the pair presets {pair_presets}, expected at most one")
+    preset = pair_presets[0] if pair_presets else None
+    kw = dict(root=root, n_pairs=n_pairs, seed=seed, config=config, params=params,
+              preset=preset, pair_list=pair_list, batch_size=batch_size, hw=hw, angles=angles,
+              gap_frame=gap_frame, min_visib_fract=min_visib_fract,
+              loader_kwargs=loader_kwargs, progress=progress, verbose=verbose,
+              infer_fn=infer_fn)
+    if "depth-noise" in presets:
+        if depth_noise is not None:
+            raise ValueError(f"depth_noise: got {depth_noise!r} with preset 'depth-noise', "
+                             "expected None (the preset sweeps the conditions itself)")
+        return _sweep(dataset, out, kw)
+    noise = parse_depth_noise(depth_noise)
     if config is None:
         config = PipelineConfig(depth="oracle", matcher="sift")
     pairs = open_pairs(dataset, root=root, n_pairs=n_pairs, seed=seed, pair_list=pair_list,
@@ -178,7 +241,8 @@ def run(dataset: str = "synthetic", *, root: str | None = None, out: str = "outp
     t0 = time.perf_counter()
     records, counts = evaluate_pairs(pairs, config, params, batch_size=batch_size, seed=seed,
                                      progress=progress, infer_fn=infer_fn,
-                                     desc=f"{dataset} {config.matcher}/{config.depth}")
+                                     desc=f"{dataset} {config.matcher}/{config.depth}",
+                                     depth_noise=None if noise.exact else noise)
     wall = time.perf_counter() - t0
     counts["not_evaluated"] = len(pairs) - counts["attempted"]
     overall = summarize_records(records)
@@ -195,7 +259,8 @@ def run(dataset: str = "synthetic", *, root: str | None = None, out: str = "outp
     im_times = list(image_times(records).values())
     doc = {
         "dataset": dataset, "root": None if root is None else os.path.abspath(root),
-        "preset": preset, "seed": seed, "setting": {"matcher": config.matcher,
+        "preset": preset, "seed": seed,
+        "depth_noise": None if noise.exact else noise.spec(), "setting": {"matcher": config.matcher,
                                                     "depth": config.depth,
                                                     "depth_prior": config.depth_prior,
                                                     "crop_size": config.crop_size,
@@ -236,4 +301,27 @@ def run(dataset: str = "synthetic", *, root: str | None = None, out: str = "outp
     if verbose:
         print(md)
         print(f"wrote {out}")
+    return doc
+
+
+def _sweep(dataset: str, out: str, kw: dict) -> dict:
+    """The ``depth-noise`` preset: :func:`run` once per condition, then the sweep table."""
+    from singref6d_jax.data.depth_noise import DEPTH_NOISE_CONDITIONS
+
+    docs = {}
+    for name, noise in DEPTH_NOISE_CONDITIONS.items():
+        docs[name] = run(dataset, out=os.path.join(out, name), depth_noise=noise, **kw)
+    md = sweep_markdown(docs)
+    files = {"sweep_md": os.path.join(out, "sweep.md"),
+             "sweep_json": os.path.join(out, "sweep.json")}
+    with open(files["sweep_md"], "w") as f:
+        f.write(md)
+    doc = {"dataset": dataset, "preset": kw["preset"], "sweep": "depth-noise",
+           "conditions": {n: {"depth_noise": d["depth_noise"], "counts": d["counts"],
+                              "overall": d["overall"], "summary": d["files"]["summary_json"]}
+                          for n, d in docs.items()},
+           "files": files}
+    write_json(files["sweep_json"], doc)
+    if kw.get("verbose", True):
+        print(md)
     return doc

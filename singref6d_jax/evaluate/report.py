@@ -21,8 +21,8 @@ from singref6d_jax.evaluate.records import (FALSE_VALID_DEG, summarize_records,
 from singref6d_jax.metrics.pose import ADD_THRESHOLD, recall
 
 __all__ = ["DEPTH_LABELS", "MATCHER_LABELS", "object_names", "summary_table",
-           "grouped_table", "failure_table", "binned_table", "viewpoint_gap_table",
-           "summary_markdown", "GAP_AXIS_PHRASES", "plot_recall_curves", "plot_viewpoint_gap"]
+           "grouped_table", "rotation_table", "failure_table", "binned_table", "viewpoint_gap_table",
+           "summary_markdown", "sweep_markdown", "GAP_AXIS_PHRASES", "plot_recall_curves", "plot_viewpoint_gap"]
 
 DEPTH_LABELS = {"oracle": "Manual (GT)", "learned": "Ours"}
 MATCHER_LABELS = {"sift": "SIFT", "loftr": "Ours (depth-aware LoFTR)"}
@@ -73,6 +73,26 @@ def summary_table(rows: Sequence[tuple[str, str, Mapping]]) -> str:
                                         + [str(s["count"]), str(s["valid_count"]),
                                            str(s.get("false_valid", "-"))]) + " |")
     return "\n".join(lines)
+
+
+def rotation_table(s: Mapping) -> str:
+    """Markdown table of the rotation-only figures of a :func:`summarize_records` summary
+    (recall of valid poses within 5 / 15 / 30 degrees over all pairs, in percent; median
+    rotation error of the valid poses) and, under a depth-noise condition, its ceiling (the
+    AR of :func:`~singref6d_jax.evaluate.records.ceiling_pose`: the ground-truth rotation
+    with the translation that the corrupted depths imply) beside the AR reached."""
+    med = s.get("re_sym_deg_median")
+    cells = [f"{100 * s.get(f'rot_recall_{a:g}', 0.0):.1f}" for a in (5, 15, 30)]
+    cells.append("-" if med is None else f"{med:.2f}°")
+    head = "| rot. recall @5° | @15° | @30° | median rot. error (valid) |"
+    sep = "|---|---|---|---|"
+    ce = s.get("ceiling")
+    if ce is not None:
+        head += " AR | ceiling AR | AR - ceiling | ceiling ADD |"
+        sep += "---|---|---|---|"
+        cells += [f"{100 * s['ar']:.1f}", f"{100 * ce['ar']:.1f}",
+                  f"{100 * (s['ar'] - ce['ar']):+.1f}", f"{100 * ce['add_0.1d']:.1f}"]
+    return "\n".join([head, sep, "| " + " | ".join(cells) + " |"])
 
 
 def grouped_table(by: Mapping, label: str, order: Sequence | None = None,
@@ -162,11 +182,44 @@ def viewpoint_gap_table(records: Sequence[Mapping]) -> tuple[dict, str]:
               f"{total['valid_count']} valid, {total['failed']} failed of {total['count']}):",
               "", per_angle, "|---|" + "---|" * len(angles)]
     lines += rows(failure_cell, 1)
+    if records and all("ceiling" in r for r in records):
+        lines += ["", "Ceiling AR (the ground-truth rotation with the translation the corrupted "
+                  f"depths imply; overall {_pct(total['ceiling']['ar'])}) and rotation recall "
+                  "@15° of the estimates:", "", per_angle, "|---|" + "---|" * len(angles)]
+        lines += rows(lambda s: [f"{_pct(s['ceiling']['ar'])} / "
+                                 f"{_pct(s['rot_recall_15'])}"], 1)
     doc = {"angles": angles, "axes": axes,
            "cells": {ax: {f"{a:g}": c for a, c in cs.items()} for ax, cs in cells.items()},
            "false_valid": total["false_valid"],
            "failures_by_status": total["failures_by_status"]}
     return doc, "\n".join(lines)
+
+
+def sweep_markdown(docs: Mapping[str, Mapping]) -> str:
+    """``sweep.md`` of the ``depth-noise`` preset: one row per condition (``{name: summary
+    document of run}``): the depth-error model, valid / false-valid / rejected by the dense
+    check, AR, its ceiling and the gap, the rotation-only recalls and median error."""
+    lines = ["# Depth-noise sweep", "",
+             "Each condition corrupts the depth the pose stage sees "
+             "(`singref6d_jax.data.depth_noise`); ceiling = the AR of the ground-truth rotation "
+             "with the translation the corrupted depths imply. Recalls in percent.", "",
+             "| condition | depth noise | pairs | valid | false valid | rejected_by_verification "
+             "| AR | ceiling AR | AR - ceiling | rot. recall @5° / @15° / @30° | median rot. "
+             "error (valid) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, d in docs.items():
+        s, c = d["overall"], d["counts"]
+        ce = s.get("ceiling")
+        med = s.get("re_sym_deg_median")
+        lines.append("| " + " | ".join([
+            name, f"`{d['depth_noise']}`" if d.get("depth_noise") else "exact",
+            str(c["attempted"]), str(c["valid"]), str(c["false_valid"]),
+            str(c["failures_by_status"].get("rejected_by_verification", 0)), _pct(s["ar"]),
+            "100 (exact)" if ce is None else _pct(ce["ar"]),
+            "-" if ce is None else f"{100 * (s['ar'] - ce['ar']):+.1f}",
+            " / ".join(_pct(s.get(f"rot_recall_{a}", 0.0)) for a in (5, 15, 30)),
+            "-" if med is None else f"{med:.2f}°"]) + " |")
+    return "\n".join(lines) + "\n"
 
 
 GAP_AXIS_PHRASES = {"world": "the world axis", "camera": "the reference camera axis",
@@ -194,7 +247,15 @@ def summary_markdown(doc: Mapping, viewpoint_gap_md: str | None = None,
           f"{counts['failed']} (failures count as incorrect); BOP CSV rows (valid only; "
           f"score = confidence) {counts['bop_csv_rows']}. Seed {doc['seed']}. Recalls in "
           "percent; ADD = ADD(S)-0.1d.", "",
-          summary_table([(setting["matcher"], setting["depth"], doc["overall"])]), "",
+          summary_table([(setting["matcher"], setting["depth"], doc["overall"])]), ""]
+    noise = doc.get("depth_noise")
+    if noise:
+        md += [f"Depth the pose stage saw: the dataset's depth corrupted by `{noise}` "
+               "(`singref6d_jax.data.depth_noise`; ground truth and the VSD test depth "
+               "untouched). Ceiling: the ground-truth rotation with the translation those "
+               "corrupted depths imply (what a perfect rigid registration reaches).", ""]
+    md += ["## Rotation" + (" and ceiling" if doc["overall"].get("ceiling") else ""), "",
+           rotation_table(doc["overall"]), "",
           "## Failures by status", "", failure_table(counts), "",
           "## By query-reference viewpoint (geodesic distance)", "",
           grouped_table(doc["by_bin"], "Bin", order=BIN_LABELS), "",

@@ -1,6 +1,8 @@
 """Per-pair cost of the verified pose stage: match-only RANSAC, + dense verification,
 + geometric hypotheses, + the local search around the best candidates, + the pattern search
-on the dense score (the default), side by side with
+on the dense score (the default), and both ends with the depth error modelled
+(``depth_error=0.03``, the learned depth's default: depth-aware thresholds and the bounded
+similarity refinement of issue #29), side by side with
 Open3D's correspondence RANSAC + point-to-point ICP (the closest reference: hypotheses from
 matches, refined on the dense clouds).
 
@@ -71,10 +73,10 @@ def main(argv=None):
     print(f"{a.pairs} pairs at {a.angle:.0f} deg, 256x256 crops, "
           f"{int(np.asarray(m.valid).sum())} SIFT matches in all, {m.valid.shape[1]} slots")
 
-    def variant(vcfg):
+    def variant(vcfg, depth_error=0.0):
         f = jax.jit(jax.vmap(lambda k, mm, a1, a2, k1, k2, T, m1, m2, g1, g2: pose_from_matches(
             k, mm, a1, a2, k1, k2, T, base.ransac, mask_q=m1, mask_r=m2, gray_q=g1, gray_r=g2,
-            verify=vcfg).solve))
+            verify=vcfg, depth_error=depth_error).T_query))
         args = (keys, m, dq, dr, Kq, Kr, jnp.asarray(b["T_ref"]), q["mask"], r["mask"], gq, gr)
         return lambda: jax.block_until_ready(f(*args))
 
@@ -83,7 +85,9 @@ def main(argv=None):
                                                          climb_rounds=0)),
             "+ geometric hypotheses": variant(VerifyConfig(perturb_top=0, climb_rounds=0)),
             "+ local search": variant(VerifyConfig(climb_rounds=0)),
-            "+ pattern search (the default)": variant(VerifyConfig())}
+            "+ pattern search (the default)": variant(VerifyConfig()),
+            "match-only RANSAC, depth_error 0.03": variant(None, 0.03),
+            "default, depth_error 0.03 (predicted depth)": variant(VerifyConfig(), 0.03)}
     res = {k: _median(fn, a.repeats) / a.pairs * 1e3 for k, fn in rows.items()}
 
     try:

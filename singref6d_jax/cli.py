@@ -380,7 +380,10 @@ def _pipeline(args):
 
     params, config = load_params(args.depth_weights, args.scaler_ckpt, args.loftr_weights,
                                  depth_prior=args.depth_prior)
-    return params, config.replace(precision=args.precision)
+    config = config.replace(precision=args.precision)
+    if getattr(args, "depth_error", None) is not None:
+        config = config.replace(depth_error=args.depth_error)
+    return params, config
 
 
 # fields of a pair: the pose flags, and the keys of a --list entry
@@ -583,6 +586,7 @@ def _pose_result(item: dict, out: dict, config, timings: dict) -> dict:
             "R": T[:3, :3].reshape(-1).tolist() if valid else None,
             "t": (T[:3, 3] * 1000.0).tolist() if valid else None,
             "T_q2r": np.asarray(out["T_q2r"][0]).tolist(),
+            "scale_q2r": float(np.asarray(out["scale_q2r"])[0]),
             "num_matches": int(np.sum(np.asarray(out["matches"].valid[0]))),
             "num_inliers": int(np.asarray(out["num_inliers"])[0]),
             "timings": {k: round(float(v), 6) for k, v in timings.items()},
@@ -711,8 +715,10 @@ POSE_EPILOG = CAMERA_HELP + """
 Output (--out, JSON; a list for --list): per pair "valid", "status" ("ok" or why it failed,
 see singref6d_jax/status.py), "confidence" and "score" (the same, in [0, 1]), "T_query"
 (4x4 object -> query camera, metres; for an invalid pair a placeholder equal to T_ref),
-"R" (9 numbers row-major) and "t" (mm) in BOP units (null when invalid), "num_matches",
-"num_inliers", "timings" (seconds: read_s, infer_s; the first pair of an image size
+"R" (9 numbers row-major) and "t" (mm) in BOP units (null when invalid), "scale_q2r" (the
+relative scale of the query depth to the reference depth estimated with the pose when a
+depth error is modelled, see --depth-error; 1 otherwise), "num_matches", "num_inliers",
+"timings" (seconds: read_s, infer_s; the first pair of an image size
 includes XLA compilation), "scene_id"/"im_id"/"obj_id" (defaults 0/0/1).
 --out-csv writes the valid poses as BOP results rows (scene_id,im_id,obj_id,score,R,t,time;
 time = the summed seconds of all pairs of that image).
@@ -839,6 +845,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="BOP models_info.json: --viz draws --obj-id's model box (min_*, "
                         "size_* mm) instead of the box of the reference's back-projected "
                         "visible points")
+    p.add_argument("--depth-error", type=float, default=None, metavar="FRACTION",
+                   help="relative depth error the pose stage models (inlier threshold and "
+                        "dense-check tolerance grow with it; a relative scale is estimated "
+                        "with the pose); default 0.03 with --depth-weights (predicted "
+                        "depth), 0 for given depth files")
     _add_weight_args(p)
 
     p = sub.add_parser("depth", help="metric depth of an image", formatter_class=fmt,

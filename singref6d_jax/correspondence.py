@@ -13,7 +13,8 @@ import jax.numpy as jnp
 
 from singref6d_jax.geometry import backproject_points, compose_query_pose
 from singref6d_jax.matching.padded import Matches
-from singref6d_jax.pose import PoseResult, RansacConfig, ransac
+from singref6d_jax.pose import (PoseResult, RansacConfig, depth_aware_threshold, ransac,
+                                refine_similarity)
 from singref6d_jax.roi import sample_nearest
 from singref6d_jax import status as st
 from singref6d_jax.verify import VerifyConfig, View, make_verifier
@@ -45,20 +46,24 @@ def matches_to_points(m: Matches, depth0, depth1, K0, K1):
 
 class QueryPose(NamedTuple):
     """T_query ``[..., 4, 4]`` (object->query camera), T_q2r ``[..., 4, 4]``, the RANSAC
-    result and the 3-D correspondences used (``p_query``, ``p_ref`` ``[..., N, 3]``,
-    ``point_valid`` ``[..., N]``)."""
+    result, the 3-D correspondences used (``p_query``, ``p_ref`` ``[..., N, 3]``,
+    ``point_valid`` ``[..., N]``) and ``scale`` ``[...]``: the relative scale of the query's
+    depth to the reference's (``T_q2r`` maps ``scale * p_query`` onto ``p_ref``; 1 unless a
+    depth error is modelled and the similarity refinement ran)."""
     T_query: jax.Array
     T_q2r: jax.Array
     solve: PoseResult
     p_query: jax.Array
     p_ref: jax.Array
     point_valid: jax.Array
+    scale: jax.Array
 
 
 def pose_from_matches(key, m: Matches, depth_q, depth_r, K_q, K_r, T_ref,
                       cfg: RansacConfig = RansacConfig(), *, mask_q=None, mask_r=None,
                       gray_q=None, gray_r=None, verify: Optional[VerifyConfig] = None,
-                      verify_thresholds: Optional[dict] = None) -> QueryPose:
+                      verify_thresholds: Optional[dict] = None,
+                      depth_error: float = 0.0) -> QueryPose:
     """Solve the query pose of one pair (``vmap`` for batches).
 
     Args:
@@ -71,8 +76,17 @@ def pose_from_matches(key, m: Matches, depth_q, depth_r, K_q, K_r, T_ref,
         against both views' depth and masks (:mod:`singref6d_jax.verify`), or None.
       verify_thresholds: optional acceptance thresholds of ``verify`` as float32 scalars
         (:func:`singref6d_jax.verify.split_thresholds`): values, not part of the program.
+      depth_error: the relative error of both views' depth (0 = exact, the default). With
+        ``e > 0`` (predicted depth) the RANSAC inlier threshold and the dense check's depth
+        tolerance grow with ``e`` times the depth, and a valid pose is refined as a bounded
+        similarity (:func:`~singref6d_jax.pose.refine_similarity`: relative scale within
+        ``1 ± cfg.max_scale``; 3-D residuals weighted by the depth's error, with the
+        matches' reprojection and epipolar residuals beside them) on the matches within
+        three inlier thresholds of it; a refinement that turns it by more than 10 degrees is
+        dropped. The reference pose anchors the scale: the query's depth is rescaled to the
+        reference's, so ``T_query`` is in the reference's metric.
     Returns:
-      :class:`QueryPose`; where the solve is invalid ``T_q2r`` is identity and
+      :class:`QueryPose`; where the solve is invalid ``T_q2r`` is identity, ``scale`` 1 and
       ``T_query = T_ref`` (a finite placeholder; check ``solve.valid`` / ``solve.status``).
       ``solve.status`` distinguishes ``too_few_matches`` (fewer than 3 valid matches) from
       ``no_depth_at_matches`` (matches, but fewer than 3 with depth on both sides).
@@ -85,11 +99,34 @@ def pose_from_matches(key, m: Matches, depth_q, depth_r, K_q, K_r, T_ref,
                              "dense verification")
         verifier = make_verifier(jax.random.fold_in(key, 1), View(depth_q, mask_q, K_q, gray_q),
                                  View(depth_r, mask_r, K_r, gray_r), verify,
-                                 thresholds=verify_thresholds)
-    res = ransac(key, p_q, p_r, ok, jnp.where(ok, jnp.maximum(m.score, 1e-3), 0.0), cfg,
-                 verify=verifier)
+                                 thresholds=verify_thresholds, depth_error=depth_error)
+    weight = jnp.where(ok, jnp.maximum(m.score, 1e-3), 0.0)
+    threshold = None
+    if depth_error:
+        z = jnp.where(ok, p_q[:, 2], jnp.nan)
+        z = jnp.where(jnp.any(ok), jnp.nanmedian(z), 0.0)
+        threshold = depth_aware_threshold(cfg.inlier_threshold, depth_error,
+                                          cfg.depth_error_gain, z)
+    res = ransac(key, p_q, p_r, ok, weight, cfg, verify=verifier, inlier_threshold=threshold)
     n_m = jnp.sum(m.valid)
     no_depth = (res.status == st.TOO_FEW_MATCHES) & (n_m >= 3)
     res = res._replace(status=jnp.where(no_depth, st.NO_DEPTH_AT_MATCHES, res.status))
-    T_query = compose_query_pose(res.T, T_ref)
-    return QueryPose(T_query, res.T, res, p_q, p_r, ok)
+    T, scale = res.T, jnp.float32(1.0)
+    if depth_error and cfg.max_scale > 0:
+        # the matches near the verified pose (3 inlier thresholds: its rotation may be a few
+        # degrees off where the depth's distortion tilted the surfaces); the refinement's
+        # robust weights sort them
+        r2 = jnp.sum((p_q @ res.T[:3, :3].T + res.T[:3, 3] - p_r) ** 2, -1)
+        near = ok & (r2 < jnp.square(3.0 * threshold))
+        Ts, s, fit = refine_similarity(res.T, p_q, p_r, jnp.where(near, weight, 0.0),
+                                       m.kpts0, m.kpts1, K_q, K_r, depth_error=depth_error,
+                                       max_scale=cfg.max_scale, pixel_sigma=cfg.pixel_sigma,
+                                       epipolar_sigma=cfg.epipolar_sigma)
+        # a refinement that turned the verified pose by more than 10 degrees left its basin
+        c = (jnp.trace(Ts[:3, :3].T @ res.T[:3, :3]) - 1.0) * 0.5
+        use = res.valid & fit & (c > jnp.cos(jnp.deg2rad(10.0)))
+        T = jnp.where(use, Ts, res.T)
+        scale = jnp.where(use, s, 1.0).astype(jnp.float32)
+        res = res._replace(T=T)
+    T_query = compose_query_pose(T, T_ref)
+    return QueryPose(T_query, T, res, p_q, p_r, ok, scale)

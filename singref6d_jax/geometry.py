@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
+    "so3_exp",
     "check_intrinsics",
     "check_rigid_pose",
     "backproject_points",
@@ -301,6 +302,24 @@ def se3(R: jax.Array, t: jax.Array) -> jax.Array:
                            jnp.broadcast_to(t, batch + (3,))[..., None]], axis=-1)
     bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], jnp.float32), batch + (1, 4))
     return jnp.concatenate([top, bottom], axis=-2)
+
+
+def so3_exp(w: jax.Array) -> jax.Array:
+    """Rotation matrix ``[..., 3, 3]`` of the rotation vector ``w`` ``[..., 3]`` (axis times
+    angle in radians; Rodrigues' formula, with its Taylor series near 0 so that it and its
+    derivatives are finite at ``w = 0``)."""
+    w = jnp.asarray(w, jnp.float32)
+    th2 = jnp.sum(w * w, -1)[..., None, None]
+    small = th2 < 1e-8
+    th2s = jnp.where(small, 1.0, th2)
+    th = jnp.sqrt(th2s)
+    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
+    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
+    z = jnp.zeros_like(w[..., 0])
+    K = jnp.stack([jnp.stack([z, -w[..., 2], w[..., 1]], -1),
+                   jnp.stack([w[..., 2], z, -w[..., 0]], -1),
+                   jnp.stack([-w[..., 1], w[..., 0], z], -1)], -2)
+    return jnp.eye(3, dtype=jnp.float32) + a * K + b * (K @ K)
 
 
 def _inverse(T):

@@ -13,7 +13,10 @@ Steps for each (query, reference) pair of a batch, in the paper's order (§3, Fi
 5. RANSAC (weighted Procrustes) -> ``T_q2r``, each hypothesis checked densely against both
    crops' depth, masks and intensities (:mod:`singref6d_jax.verify`, beyond the paper;
    ``verify=None`` for match-only RANSAC); ``T_query = inv(T_q2r) @ T_ref``. Every pair
-   gets a ``status`` (:mod:`singref6d_jax.status`) and a ``confidence``.
+   gets a ``status`` (:mod:`singref6d_jax.status`) and a ``confidence``. Predicted depth
+   errs: with ``depth_error > 0`` (the learned depth's default) the thresholds grow with
+   the depth's stated error and a valid pose is refined as a bounded similarity, the
+   reference's metric anchoring the query's scale (``scale_q2r``).
 
 The batch runs as separately compiled stages with no host round-trip between them (arrays
 stay on the device): the encoding of each side (full-frame depth -> crop -> LoFTR features;
@@ -55,6 +58,9 @@ __all__ = ["PipelineConfig", "infer", "encode_reference", "validate_batch"]
 
 DEPTH_SOURCES = ("learned", "oracle")
 MATCHERS = ("loftr", "sift")
+# the relative depth error the pose stage models for the learned depth by default (the
+# paper's fine-tuned depth: Abs.Rel. 3.9 % on Toyota-Light, 8.2 % on REAL275)
+LEARNED_DEPTH_ERROR = 0.03
 
 
 @dataclass(frozen=True)
@@ -74,6 +80,19 @@ class PipelineConfig:
     sift: :class:`~singref6d_jax.matching.sift.SiftConfig` for the SIFT matcher.
     depth_model: ``SingRefDepthConfig`` of the learned depth model.
     loftr: ``LoFTRConfig`` of the matcher.
+    depth_error: the relative error of both views' depth that the pose stage models
+      (a fraction of the depth; :func:`singref6d_jax.correspondence.pose_from_matches`):
+      inlier threshold and dense-check tolerance grow with it, and a valid pose is refined
+      as a bounded similarity (relative scale, returned as ``scale_q2r``) with the matches'
+      reprojection residuals beside the 3-D ones. ``None`` (default): 0 for ``depth="oracle"``
+      (exact depth: none of it runs) and :data:`LEARNED_DEPTH_ERROR` (0.03) for
+      ``depth="learned"`` (the paper's fine-tuned depth: Abs.Rel. 3.9 % on Toyota-Light).
+      Give it for depth from elsewhere (e.g. an oracle path fed predicted depth).
+    min_mask_pixels: a pair whose query or reference mask (full frame) has fewer pixels than
+      this comes back ``valid=False`` with status ``mask_too_small``: an object of a few
+      pixels carries no pose (its crop is an upsampled blob whose matches and depth say
+      nothing about the rotation). 64 pixels is an 8x8 patch; the synthetic objects cover
+      2,000-20,000 pixels at 640x480.
     precision: ``None`` (keep the compute dtypes of ``depth_model`` and ``loftr`` as given;
       their default is float32) or a :mod:`~singref6d_jax.precision` policy ``"float32"`` /
       ``"bfloat16"`` / ``"auto"`` (bf16 where the backend has native bf16, see
@@ -91,6 +110,8 @@ class PipelineConfig:
     sift: SiftConfig = field(default_factory=lambda: SiftConfig(num_slots=1024))
     depth_model: Any = None
     loftr: Any = None
+    min_mask_pixels: int = 64
+    depth_error: Optional[float] = None
     precision: Optional[str] = None
 
     def __post_init__(self):
@@ -105,6 +126,16 @@ class PipelineConfig:
             raise ValueError(f"depth: got {self.depth!r}, expected one of {DEPTH_SOURCES}")
         if self.matcher not in MATCHERS:
             raise ValueError(f"matcher: got {self.matcher!r}, expected one of {MATCHERS}")
+        if self.depth_error is None:
+            object.__setattr__(self, "depth_error",
+                               0.0 if self.depth == "oracle" else LEARNED_DEPTH_ERROR)
+        if not (isinstance(self.depth_error, (int, float)) and 0.0 <= self.depth_error < 0.5):
+            raise ValueError(f"depth_error: got {self.depth_error!r}, expected a fraction of "
+                             "the depth in [0, 0.5) or None (by the depth source)")
+        object.__setattr__(self, "depth_error", float(self.depth_error))
+        if not isinstance(self.min_mask_pixels, int) or self.min_mask_pixels < 1:
+            raise ValueError(f"min_mask_pixels: got {self.min_mask_pixels!r}, expected an int "
+                             ">= 1 (pixels of the full-frame mask)")
         if self.crop_size < 16 or self.crop_size % 8:
             raise ValueError(f"crop_size: got {self.crop_size}, expected a multiple of 8 >= 16")
         if self.depth == "learned" and self.depth_model is None:
@@ -115,6 +146,8 @@ class PipelineConfig:
                              "(or use matcher='sift')")
 
     def replace(self, **kw) -> "PipelineConfig":
+        if "depth" in kw and "depth_error" not in kw and kw["depth"] != self.depth:
+            kw["depth_error"] = None          # the new depth source's default
         return dataclasses.replace(self, **kw)
 
 
@@ -259,7 +292,8 @@ def _encode_side(params, rgb, mask, K, depth, cfg: PipelineConfig):
     crop = _crop(rgb, mask, K, full, cfg)
     d = crop.depth
     enc = {"rgb": crop.rgb, "mask": crop.mask, "K": crop.K, "box": crop.box,
-           "crop_valid": crop.valid, "depth": d, "prior_used": prior_used}
+           "crop_valid": crop.valid, "depth": d, "prior_used": prior_used,
+           "mask_pixels": jnp.sum(mask, (1, 2)).astype(jnp.int32)}
     if cfg.matcher == "loftr":
         from singref6d_jax.models.loftr import loftr
 
@@ -272,19 +306,22 @@ def _gray(rgb):
     return luma(rgb) / 255.0
 
 
-def _solve(key, m: Matches, q, r, T_ref, thresholds, cfg: PipelineConfig):
+def _solve(key, m: Matches, q, r, T_ref, values, cfg: PipelineConfig):
+    thresholds = values["verify"]
     B = T_ref.shape[0]
     keys = jax.random.split(key, B)
     qp = jax.vmap(lambda k, mm, dq, dr, Kq, Kr, T, mq, mr, gq, gr: pose_from_matches(
         k, mm, dq, dr, Kq, Kr, T, cfg.ransac, mask_q=mq, mask_r=mr, gray_q=gq, gray_r=gr,
-        verify=cfg.verify, verify_thresholds=thresholds))(
+        verify=cfg.verify, verify_thresholds=thresholds, depth_error=cfg.depth_error))(
         keys, m, q["depth"], r["depth"], q["K"], r["K"], T_ref, q["mask"], r["mask"],
         _gray(q["rgb"]), _gray(r["rgb"]))
     # the first failing stage, in pipeline order
     empty = ~q["crop_valid"] | ~r["crop_valid"]
+    small = ((q["mask_pixels"] < values["min_mask_pixels"])
+             | (r["mask_pixels"] < values["min_mask_pixels"]))
     outside = ~jnp.any(q["mask"], (1, 2)) | ~jnp.any(r["mask"], (1, 2))
-    status = jnp.where(empty, st.EMPTY_MASK,
-                       jnp.where(outside, st.CROP_OUTSIDE_IMAGE, qp.solve.status))
+    status = jnp.where(outside, st.CROP_OUTSIDE_IMAGE, qp.solve.status)
+    status = jnp.where(empty, st.EMPTY_MASK, jnp.where(small, st.MASK_TOO_SMALL, status))
     valid = qp.solve.valid & (status == st.OK)
     eye = jnp.broadcast_to(jnp.eye(4, dtype=jnp.float32), qp.T_q2r.shape)
     T_q2r = jnp.where(valid[:, None, None], qp.T_q2r, eye)
@@ -292,6 +329,7 @@ def _solve(key, m: Matches, q, r, T_ref, thresholds, cfg: PipelineConfig):
     s = cfg.crop_size
     out = {
         "T_query": T_query, "T_q2r": T_q2r, "valid": valid,
+        "scale_q2r": jnp.where(valid, qp.scale, 1.0),
         "status": status.astype(jnp.int32),
         "confidence": jnp.where(valid, qp.solve.confidence, 0.0),
         "inliers": qp.solve.inliers & valid[:, None],
@@ -323,7 +361,8 @@ def _encoding(cfg: PipelineConfig) -> PipelineConfig:
     """``cfg`` with the settings the encoding never reads (RANSAC, verification, SIFT) at
     fixed values: pipelines that differ only in their pose stage or SIFT settings share one
     compiled encoding program."""
-    return cfg.replace(ransac=_ENCODING_RANSAC, verify=None, sift=_ENCODING_SIFT)
+    return cfg.replace(ransac=_ENCODING_RANSAC, verify=None, sift=_ENCODING_SIFT,
+                       depth_error=0.0, min_mask_pixels=64)
 
 
 @partial(jax.jit, static_argnames=("cfg",))
@@ -337,15 +376,17 @@ def _encode(params, rgb, mask, K, depth, cfg):
 
 
 def _pose_program(cfg: PipelineConfig):
-    """``(program config, thresholds)`` of the pose stage: ``cfg`` reduced to what the pose
-    stage reads (crop size, RANSAC, verification), the rest at fixed values, with the
-    verification's acceptance thresholds passed as values
-    (:func:`singref6d_jax.verify.split_thresholds`): pipelines that differ only in their
-    depth, matcher or thresholds share one compiled pose program."""
+    """``(program config, values)`` of the pose stage: ``cfg`` reduced to what the pose
+    stage reads (crop size, RANSAC, verification, the modelled depth error), the rest at
+    fixed values, with the verification's acceptance thresholds
+    (:func:`singref6d_jax.verify.split_thresholds`) and ``min_mask_pixels`` passed as
+    values: pipelines that differ only in their depth, matcher or thresholds share one
+    compiled pose program."""
     v, thresholds = (None, None) if cfg.verify is None else split_thresholds(cfg.verify)
+    values = {"verify": thresholds, "min_mask_pixels": np.int32(cfg.min_mask_pixels)}
     program = PipelineConfig(depth="oracle", matcher="sift", crop_size=cfg.crop_size,
-                             ransac=cfg.ransac, verify=v)
-    return program, thresholds
+                             ransac=cfg.ransac, verify=v, depth_error=cfg.depth_error)
+    return program, values
 
 
 @partial(jax.jit, static_argnames=("cfg",))
@@ -412,7 +453,10 @@ def infer(params: Optional[Mapping], batch: Mapping, config: PipelineConfig = No
       ref_cache: output of :func:`encode_reference` (batch 1 or ``B``).
     Returns:
       dict: ``T_query`` ``[B, 4, 4]`` (object -> query camera; equals ``T_ref`` where not
-      valid), ``T_q2r`` ``[B, 4, 4]`` (identity where not valid), ``valid`` ``[B]``,
+      valid), ``T_q2r`` ``[B, 4, 4]`` (identity where not valid; it maps ``scale_q2r``
+      times the query's crop points onto the reference's), ``scale_q2r`` ``[B]`` (the
+      relative scale of the query depth to the reference depth estimated with the pose
+      when ``depth_error > 0``; 1 otherwise and where not valid), ``valid`` ``[B]``,
       ``matches`` (:class:`Matches` in full-image pixels of each image, ``[B, N]``),
       ``matches_crop`` (crop pixels), ``inliers`` ``[B, N]``, ``num_inliers`` ``[B]``,
       ``depth_query``/``depth_ref`` ``[B, s, s]`` crop depth maps (metres; the full-frame

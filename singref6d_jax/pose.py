@@ -22,12 +22,14 @@ from typing import Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from singref6d_jax import status as st
-from singref6d_jax.geometry import se3
+from singref6d_jax.geometry import se3, so3_exp
 
 __all__ = ["RansacConfig", "PoseResult", "weighted_procrustes", "spectral_filter", "ransac",
-           "solve_pose", "check_correspondences", "span_ratio", "Verifier"]
+           "solve_pose", "check_correspondences", "span_ratio", "Verifier",
+           "depth_aware_threshold", "refine_similarity"]
 
 
 @dataclass(frozen=True)
@@ -46,6 +48,21 @@ class RansacConfig:
       top_k: with a dense verifier (:func:`ransac` ``verify=``), every hypothesis is scored
         densely and this many of the best are refined and scored again; the verifier picks
         the winner.
+
+    Depth that errs (used only with a stated relative depth error ``e > 0``, e.g.
+    ``PipelineConfig.depth_error`` for predicted depth; exact depth, ``e = 0``, runs none of
+    it):
+      depth_error_gain: the inlier threshold becomes ``sqrt(inlier_threshold² +
+        (depth_error_gain * e * z)²)`` with ``z`` the median depth of the query points
+        (:func:`depth_aware_threshold`).
+      max_scale: the verified pose is refined as a bounded similarity (relative scale within
+        ``1 ± max_scale``, :func:`refine_similarity`) on its inliers, 3-D residuals weighted
+        by the depth's error and the matches' reprojections (pixels) beside them;
+        0 turns the refinement off.
+      pixel_sigma: the matches' pixel error (crop pixels) of the reprojection residuals in
+        that refinement.
+      epipolar_sigma: the same for its epipolar (Sampson) residuals, which read no depth at
+        all (``None``: none).
 
     Acceptance (a pose is ``valid`` only if all hold; the defaults were chosen from the
     false-valid / false-invalid counts on the synthetic evaluation sets, see
@@ -69,6 +86,10 @@ class RansacConfig:
     spectral_keep: float = 0.1
     min_sample_area: float = 1e-8
     top_k: int = 16
+    depth_error_gain: float = 0.5
+    max_scale: float = 0.15
+    pixel_sigma: float = 3.0
+    epipolar_sigma: Optional[float] = 0.5
 
     def __post_init__(self):
         if self.num_hypotheses < 1:
@@ -86,6 +107,16 @@ class RansacConfig:
             raise ValueError(f"min_span: got {self.min_span}, expected a fraction in [0, 1]")
         if self.top_k < 1:
             raise ValueError(f"top_k: got {self.top_k}, expected >= 1")
+        if not self.depth_error_gain >= 0:
+            raise ValueError(f"depth_error_gain: got {self.depth_error_gain}, expected >= 0")
+        if not 0.0 <= self.max_scale < 1.0:
+            raise ValueError(f"max_scale: got {self.max_scale}, expected a fraction in [0, 1) "
+                             "(0 = no similarity refinement)")
+        if not self.pixel_sigma > 0:
+            raise ValueError(f"pixel_sigma: got {self.pixel_sigma}, expected > 0 pixels")
+        if self.epipolar_sigma is not None and not self.epipolar_sigma > 0:
+            raise ValueError(f"epipolar_sigma: got {self.epipolar_sigma}, expected > 0 pixels "
+                             "or None")
 
 
 class PoseResult(NamedTuple):
@@ -286,7 +317,7 @@ class Verifier(NamedTuple):
     climb_check: Optional[Callable] = None
 
 
-def _msac_hypotheses(key, src, dst, valid, valid_s, cfg: RansacConfig):
+def _msac_hypotheses(key, src, dst, valid, valid_s, cfg: RansacConfig, th):
     """``num_hypotheses`` 3-point hypotheses among ``valid_s`` and their MSAC scores over
     ``valid``: ``(T [H, 4, 4], score [H])`` (``-inf`` for degenerate samples)."""
     n_valid = jnp.sum(valid_s).astype(jnp.int32)
@@ -306,7 +337,6 @@ def _msac_hypotheses(key, src, dst, valid, valid_s, cfg: RansacConfig):
     nondeg = well_shaped(s3) & well_shaped(d3)
     Th, ok = weighted_procrustes(s3, d3)                                    # [H, 4, 4]
     ok = ok & nondeg & (n_valid >= 3)
-    th = cfg.inlier_threshold
     r2 = _residuals_sq(Th, src[None], dst[None])                            # [H, N]
     # MSAC score (Torr & Zisserman 2000): each valid correspondence contributes
     # 1 - min(r²/th², 1), i.e. an inlier count that also prefers smaller inlier residuals.
@@ -314,9 +344,9 @@ def _msac_hypotheses(key, src, dst, valid, valid_s, cfg: RansacConfig):
     return Th, jnp.where(ok, jnp.sum(gain, -1), -jnp.inf)
 
 
-def _irls(T, src, dst, valid, weight, cfg: RansacConfig):
-    """Iteratively-reweighted least squares (Geman–McClure) on the inliers of ``T``."""
-    th = cfg.inlier_threshold
+def _irls(T, src, dst, valid, weight, cfg: RansacConfig, th):
+    """Iteratively-reweighted least squares (Geman–McClure) on the inliers of ``T``
+    (``th``: the inlier threshold, metres)."""
 
     def refine(_, T):
         r2 = _residuals_sq(T, src, dst)
@@ -331,7 +361,7 @@ def _irls(T, src, dst, valid, weight, cfg: RansacConfig):
 
 
 def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig,
-                   verify: Optional[Verifier] = None) -> PoseResult:
+                   verify: Optional[Verifier] = None, threshold=None) -> PoseResult:
     valid = valid & jnp.all(jnp.isfinite(src), -1) & jnp.all(jnp.isfinite(dst), -1)
     src = jnp.where(valid[:, None], src, 0.0)
     dst = jnp.where(valid[:, None], dst, 0.0)
@@ -343,15 +373,16 @@ def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig,
         valid_s = valid
     n_valid = jnp.sum(valid).astype(jnp.int32)
     nv = jnp.maximum(n_valid, 1).astype(jnp.float32)
-    th2 = cfg.inlier_threshold ** 2
-    Th, score = _msac_hypotheses(key, src, dst, valid, valid_s, cfg)
+    th = cfg.inlier_threshold if threshold is None else threshold
+    th2 = th * th
+    Th, score = _msac_hypotheses(key, src, dst, valid, valid_s, cfg, th)
 
     def supported(num):
         return (num >= cfg.min_inliers) & (num >= cfg.min_inlier_fraction * n_valid)
 
     if verify is None:
         best = jnp.argmax(score)
-        T = _irls(Th[best], src, dst, valid, weight, cfg)
+        T = _irls(Th[best], src, dst, valid, weight, cfg, th)
         inliers = valid & (_residuals_sq(T, src, dst) < th2)
         num = jnp.sum(inliers).astype(jnp.int32)
         support = supported(num) & jnp.isfinite(score[best])
@@ -365,7 +396,7 @@ def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig,
         real = jnp.isfinite(score)
         rank0 = verify.score(Th, jnp.where(real, score, 0.0) / nv)[0]
         top_s, top_i = jax.lax.top_k(jnp.where(real, rank0, -jnp.inf), k)
-        Tk = jax.vmap(lambda T: _irls(T, src, dst, valid, weight, cfg))(Th[top_i])
+        Tk = jax.vmap(lambda T: _irls(T, src, dst, valid, weight, cfg, th))(Th[top_i])
         cand_ok = jnp.isfinite(top_s)             # a real (non-degenerate) hypothesis
         if verify.hypotheses is not None:
             G = verify.hypotheses.shape[0]
@@ -432,7 +463,7 @@ def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig,
 
 def ransac(key: jax.Array, src: jax.Array, dst: jax.Array, valid: jax.Array | None = None,
            weight: jax.Array | None = None, cfg: RansacConfig = RansacConfig(),
-           verify: Optional[Verifier] = None) -> PoseResult:
+           verify: Optional[Verifier] = None, inlier_threshold=None) -> PoseResult:
     """Robust ``src -> dst`` rigid transform from padded correspondences (jit-able).
 
     Args:
@@ -447,6 +478,9 @@ def ransac(key: jax.Array, src: jax.Array, dst: jax.Array, valid: jax.Array | No
         and ranked again; with ``verify.perturb`` the ``verify.perturb_top`` best are
         perturbed and the copies join the pool; the winner must pass the dense check (status
         ``rejected_by_verification`` otherwise).
+      inlier_threshold: optional (traced) float32 scalar replacing ``cfg.inlier_threshold``
+        (metres; unbatched inputs only), e.g. one that grows with the depth's error
+        (:func:`depth_aware_threshold`).
     Returns:
       :class:`PoseResult`. Deterministic for a given key. A pose is valid only with enough
       inliers in count (``min_inliers``) and fraction (``min_inlier_fraction``), spanning
@@ -463,7 +497,10 @@ def ransac(key: jax.Array, src: jax.Array, dst: jax.Array, valid: jax.Array | No
     weight = jnp.asarray(weight, jnp.float32)
     batch = src.shape[:-2]
     if not batch:
-        return _ransac_single(key, src, dst, valid, weight, cfg, verify)
+        return _ransac_single(key, src, dst, valid, weight, cfg, verify, inlier_threshold)
+    if inlier_threshold is not None:
+        raise ValueError("inlier_threshold: got a value with batched src, expected unbatched "
+                         "[N, 3] inputs (vmap the caller)")
     if verify is not None:
         raise ValueError(f"verify: got a verifier with batched src {src.shape}, expected "
                          "unbatched [N, 3] inputs (vmap the caller)")
@@ -488,3 +525,139 @@ def solve_pose(key, src, dst, valid=None, weight=None, cfg: RansacConfig = Ransa
     if weight is not None and jnp.shape(weight) != jnp.shape(src)[:-1]:
         raise ValueError(f"weight: got shape {jnp.shape(weight)}, expected {jnp.shape(src)[:-1]}")
     return _ransac_jit(key, src, dst, valid, weight, cfg=cfg)
+
+
+def depth_aware_threshold(base, depth_error, gain, z):
+    """A distance tolerance that grows with the depth's own error: ``sqrt(base² + (gain *
+    depth_error * z)²)`` (metres; ``z`` the typical depth of the points, metres). With
+    ``depth_error = 0`` (exact depth) it is ``base``; a monocular depth map errs by a
+    fraction of the depth, so two views of the same surface disagree by about that much
+    times the distance."""
+    return jnp.sqrt(jnp.square(jnp.float32(base)) + jnp.square(gain * depth_error * z))
+
+
+def _fundamental(R, t, K_src, K_dst):
+    """``F = K_dst^-T [t]x R K_src^-1``: ``x_dst^T F x_src = 0`` for the pixels of a point
+    seen in both cameras (``X_dst = R X_src + t``)."""
+    tx = jnp.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    return jnp.linalg.inv(K_dst).T @ (tx @ R) @ jnp.linalg.inv(K_src)
+
+
+def _sampson(F, uv_src, uv_dst):
+    """Sampson distance (pixels) of pixel pairs ``[N, 2]`` to the epipolar geometry ``F``."""
+    xs = jnp.concatenate([uv_src, jnp.ones_like(uv_src[:, :1])], -1)
+    xd = jnp.concatenate([uv_dst, jnp.ones_like(uv_dst[:, :1])], -1)
+    Fx = xs @ F.T                                   # F x_src  [N, 3]
+    Ftx = xd @ F                                    # F^T x_dst
+    e = jnp.sum(xd * Fx, -1)
+    den = Fx[:, 0] ** 2 + Fx[:, 1] ** 2 + Ftx[:, 0] ** 2 + Ftx[:, 1] ** 2
+    return e / jnp.sqrt(jnp.maximum(den, 1e-12))
+
+
+def refine_similarity(T, src, dst, w, uv_src, uv_dst, K_src, K_dst, *, depth_error,
+                      max_scale: float = 0.15, pixel_sigma: float = 3.0,
+                      point_sigma: float = 0.002, iters: int = 10,
+                      epipolar_sigma: float | None = 0.5):
+    """Refine a ``src -> dst`` pose with a relative scale, where the depth errs.
+
+    Monocular depth gives each view its own scale error and a smooth distortion; the
+    pixels of the matches do not err with it. The model is a bounded similarity
+    ``dst ≈ s R src + t`` (``|log s| <= log(1 + max_scale)``: the object is the same size in
+    both views, so ``s`` undoes their relative scale error) fitted by Levenberg-Marquardt to
+    these residuals of each correspondence ``i`` (weight ``w_i``; 0 = unused), the 3-D one
+    and the pixel ones each with a Geman-McClure weight (on the mean square per coordinate;
+    the pixel weight from the reprojections) whose scale shrinks from 8 to 3 standard
+    deviations over the iterations (graduated: a start a few degrees off puts right matches
+    tens of pixels off):
+
+    * 3-D: ``(s R src_i + t - dst_i) / sigma_i`` with ``sigma_i² = point_sigma² +
+      depth_error² (|s src_i|² + |dst_i|²)``: the depth's stated error per point;
+    * epipolar (with ``epipolar_sigma``): the Sampson distance (pixels) of
+      ``(uv_src_i, uv_dst_i)`` to ``E = [t]x R`` over ``epipolar_sigma``, which reads no
+      depth at all;
+    * reprojection, both ways (pixels over ``pixel_sigma``): ``dst_i`` moved into the
+      source camera and projected against ``uv_src_i``, and ``s R src_i + t`` projected
+      into the destination camera against ``uv_dst_i``. A reprojection does not read the
+      depth of the view it is projected into, nor the scale, so each sees one view's
+      distortion instead of both; where the depth's smooth distortion tilts the surfaces,
+      the rotation follows the matches' pixels.
+
+    Args:
+      T: ``[4, 4]`` initial pose (e.g. the verified RANSAC pose). src, dst: ``[N, 3]``
+        metres; w: ``[N]``; uv_src, uv_dst: ``[N, 2]`` pixels of the points in their views
+        with intrinsics K_src, K_dst ``[3, 3]``. depth_error: relative depth error (> 0;
+        may be traced).
+    Returns:
+      ``(T [4, 4], s, ok)``: the rigid part ``[R, t]`` (it maps ``s * src`` onto ``dst``),
+      the scale, and whether the fit ran (at least 6 weighted correspondences and a finite
+      result); otherwise ``(T, 1, False)``.
+    """
+    src = jnp.asarray(src, jnp.float32)
+    dst = jnp.asarray(dst, jnp.float32)
+    w = jnp.maximum(jnp.asarray(w, jnp.float32), 0.0)
+    lmax = float(np.log1p(max_scale))
+
+    def state(x, R0, t0, l0):
+        return so3_exp(x[:3]) @ R0, t0 + x[3:6], jnp.clip(l0 + x[6], -lmax, lmax)
+
+    def project(K, p):
+        z = jnp.maximum(p[:, 2:3], 1e-6)
+        return (p[:, :2] / z) * jnp.stack([K[0, 0], K[1, 1]]) + jnp.stack([K[0, 2], K[1, 2]])
+
+    def residuals(x, R0, t0, l0, wr):
+        R, t, l = state(x, R0, t0, l0)
+        sc = jnp.exp(l)
+        p = sc * src @ R.T + t                      # query points in the reference camera
+        back = (dst - t) @ R                        # reference points in the query camera
+        sig = jnp.sqrt(point_sigma ** 2 + depth_error ** 2
+                       * (sc * sc * jnp.sum(src * src, -1) + jnp.sum(dst * dst, -1)))
+        r3 = (p - dst) / sig[:, None]
+        # reprojections: blind to the depth of the view projected into (and to the scale)
+        rq = (project(K_src, back) - uv_src) / pixel_sigma
+        rr = (project(K_dst, p) - uv_dst) / pixel_sigma
+        sw = jnp.sqrt(wr)
+        parts = [(r3 * sw[:, :1]).ravel(), (rq * sw[:, 1:]).ravel(), (rr * sw[:, 1:]).ravel()]
+        if epipolar_sigma is not None:
+            tn = t / jnp.maximum(jnp.linalg.norm(t), 1e-9)
+            re = _sampson(_fundamental(R, tn, K_src, K_dst), uv_src, uv_dst) / epipolar_sigma
+            parts.append(re * sw[:, 1])
+        return jnp.concatenate(parts)
+
+    def robust(x, R0, t0, l0, c2):
+        r = residuals(x, R0, t0, l0, jnp.ones((src.shape[0], 2), jnp.float32))
+        n = src.shape[0]
+        r3 = jnp.sum(r[:3 * n].reshape(n, 3) ** 2, -1) / 3.0
+        r2 = (jnp.sum(r[3 * n:5 * n].reshape(n, 2) ** 2, -1)
+              + jnp.sum(r[5 * n:7 * n].reshape(n, 2) ** 2, -1)) / 4.0
+        gm = lambda q: (c2 / (c2 + q)) ** 2
+        return jnp.stack([w * gm(r3), w * gm(r2)], -1)
+
+    R0, t0 = T[:3, :3], T[:3, 3]
+    zero = jnp.zeros(7, jnp.float32)
+
+    def cost(x, R0, t0, l0, wr):
+        r = residuals(x, R0, t0, l0, wr)
+        return jnp.sum(r * r)
+
+    def step(k, carry):
+        R0, t0, l0, lam = carry
+        # graduated robustness: the Geman-McClure scale starts at 8 standard deviations
+        # (a start a few degrees off puts right matches tens of pixels off their
+        # lines) and shrinks to 3
+        c = jnp.maximum(3.0, 8.0 * 0.7 ** k.astype(jnp.float32))
+        wr = robust(zero, R0, t0, l0, c * c)
+        r = residuals(zero, R0, t0, l0, wr)
+        J = jax.jacfwd(residuals)(zero, R0, t0, l0, wr)                      # [M, 7]
+        H = J.T @ J
+        g = J.T @ r
+        dx = -jnp.linalg.solve(H + lam * (jnp.diag(jnp.diag(H)) + 1e-6 * jnp.eye(7)), g)
+        better = cost(dx, R0, t0, l0, wr) < jnp.sum(r * r)
+        better = better & jnp.all(jnp.isfinite(dx))
+        R1, t1, l1 = state(jnp.where(better, dx, zero), R0, t0, l0)
+        return R1, t1, l1, jnp.where(better, lam * 0.3, lam * 4.0)
+
+    R, t, l, _ = jax.lax.fori_loop(0, iters, step, (R0, t0, jnp.float32(0.0), jnp.float32(1e-3)))
+    ok = (jnp.sum(w > 0) >= 6) & jnp.all(jnp.isfinite(R)) & jnp.all(jnp.isfinite(t))
+    ok = ok & jnp.isfinite(l)
+    Tn = se3(R, t)
+    return jnp.where(ok, Tn, T), jnp.where(ok, jnp.exp(l), 1.0), ok

@@ -64,7 +64,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from singref6d_jax.geometry import backproject_points, project, se3, se3_inverse, transform_points
-from singref6d_jax.pose import Verifier, weighted_procrustes
+from singref6d_jax.pose import Verifier, depth_aware_threshold, weighted_procrustes
 from singref6d_jax.roi import nearest_pixels, sample_nearest, take_nearest
 
 __all__ = ["VerifyConfig", "View", "object_points", "consistency", "rotation_grid",
@@ -151,6 +151,11 @@ class VerifyConfig:
       winners of the viewpoint-gap preset (seeds 0 and 1) and of the default synthetic set,
       replayed with every climbed pose accepted, reach 0.25 fresh confidence but at most
       0.27 visible-normalised.
+    depth_error_gain: with a stated relative depth error ``e`` (``make_verifier``'s
+      ``depth_error``; 0 for exact depth), the depth tolerance becomes
+      ``sqrt(tol² + (depth_error_gain * e * z)²)`` with ``z`` the mean depth of the query's
+      object points (:func:`singref6d_jax.pose.depth_aware_threshold`): two predicted depth
+      maps of the same surface disagree by about their error times the distance.
 
     The defaults of ``min_score``, ``strong_score`` and the local search were chosen on the
     viewpoint-gap preset (``benchmarks/RESULTS.md``, issue #13) as the largest AR at large
@@ -200,6 +205,7 @@ class VerifyConfig:
     check_points: int = 1024
     climb_score: float = 0.18
     climb_visible: float = 0.35
+    depth_error_gain: float = 0.5
 
     def __post_init__(self):
         if self.num_points < 8:
@@ -246,6 +252,8 @@ class VerifyConfig:
         if not 0.0 <= self.climb_visible <= 1.0:
             raise ValueError(f"climb_visible: got {self.climb_visible}, expected a value in "
                              "[0, 1]")
+        if not self.depth_error_gain >= 0:
+            raise ValueError(f"depth_error_gain: got {self.depth_error_gain}, expected >= 0")
         if self.check_points < 8:
             raise ValueError(f"check_points: got {self.check_points}, expected >= 8")
         if not 0 < self.climb_angle < 90:
@@ -559,11 +567,13 @@ def _enough(q: _Side, r: _Side) -> jax.Array:
 
 
 def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig,
-                  thresholds: Optional[dict] = None) -> Verifier:
+                  thresholds: Optional[dict] = None, depth_error: float = 0.0) -> Verifier:
     """A :class:`~singref6d_jax.pose.Verifier` of query->reference poses for one pair.
 
     ``thresholds``: the acceptance thresholds as (possibly traced) float32 scalars, keyed by
-    name (the second value of :func:`split_thresholds`), instead of ``cfg``'s."""
+    name (the second value of :func:`split_thresholds`), instead of ``cfg``'s.
+    ``depth_error``: the relative error of both views' depth (0 = exact; see
+    ``VerifyConfig.depth_error_gain``)."""
     th = {n: getattr(cfg, n) for n in THRESHOLDS}
     if thresholds is not None:
         unknown = set(thresholds) - set(THRESHOLDS)
@@ -578,6 +588,9 @@ def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig,
     q, r = _side(kq, view_q, cfg), _side(kr, view_r, cfg)
     size = jnp.maximum(_size(q.pts, q.ok), _size(r.pts, r.ok))
     tol = jnp.maximum(cfg.depth_tolerance * size, cfg.min_tolerance)
+    if depth_error:
+        tol = depth_aware_threshold(tol, depth_error, cfg.depth_error_gain,
+                                    _centroid(q.pts, q.ok)[2])
     enough = _enough(q, r)
 
     def score(T, inlier_fraction):

@@ -315,3 +315,18 @@ def test_dtype_checks_and_valid_shapes_still_accepted():
     assert float(g.translation_error(np.array([3.0, 4.0, 0.0]), np.zeros(3))) == pytest.approx(5.0)
     assert g.backproject_depth(np.ones((2, 4, 6)), K).shape == (2, 4, 6, 3)
     assert g.backproject_depth(D2, np.tile(K, (2, 1, 1))).shape == (2, 4, 6, 3)
+
+
+def test_so3_exp_matches_rodrigues_and_is_smooth_at_zero():
+    from scipy.spatial.transform import Rotation
+
+    from singref6d_jax.geometry import so3_exp
+
+    rng = np.random.default_rng(0)
+    w = np.r_[rng.normal(size=(16, 3)), [[0.0, 0.0, 0.0], [1e-5, -2e-5, 3e-6], [0, 0, np.pi]]]
+    R = np.asarray(jax.jit(so3_exp)(w.astype(np.float32)))
+    np.testing.assert_allclose(R, Rotation.from_rotvec(w).as_matrix(), atol=2e-6)
+    # finite derivatives at 0 (the refinement's Levenberg-Marquardt differentiates there)
+    J = np.asarray(jax.jit(jax.jacfwd(so3_exp))(np.zeros(3, np.float32)))
+    assert np.all(np.isfinite(J))
+    np.testing.assert_allclose(J[:, :, 2], [[0, -1, 0], [1, 0, 0], [0, 0, 0]], atol=1e-6)

@@ -355,3 +355,73 @@ def test_typed_and_raw_keys_are_accepted(pairs, oracle):
     assert out["valid"].all()
     gt = np.stack([p.query.T_m2c for p in pairs])
     assert np.all(angle_deg(out["T_query"], gt) < 3.0)
+
+
+def _one_pixel(mask):
+    """A mask with only the first pixel of ``mask`` set."""
+    out = np.zeros_like(mask)
+    v, u = np.argwhere(mask)[0]
+    out[v, u] = True
+    return out
+
+
+def test_tiny_masks_are_mask_too_small(learned, learned_run, oracle):
+    """A one-pixel query mask (pair 0) and one-pixel masks on both sides (pair 1) carry no
+    pose: ``valid=False``, status ``mask_too_small``, finite placeholder poses, on the SIFT
+    path and the learned one; the threshold is the config's (in pixels)."""
+    from singref6d_jax.status import status_names
+
+    b = oracle[0]
+    qm, rm = b["query_mask"].copy(), b["ref_mask"].copy()
+    qm[0], qm[1], rm[1] = _one_pixel(qm[0]), _one_pixel(qm[1]), _one_pixel(rm[1])
+    out = jax.device_get(infer(None, {**b, "query_mask": qm, "ref_mask": rm}, ORACLE))
+    assert status_names(out["status"]) == ["mask_too_small"] * 2
+    assert not out["valid"].any() and np.all(out["confidence"] == 0)
+    np.testing.assert_array_equal(out["T_query"], b["T_ref"])
+    params, lcfg = learned
+    lb = learned_run[0]
+    lq = lb["query_mask"].copy()
+    lq[0] = _one_pixel(lq[0])
+    out = jax.device_get(infer(params, {**lb, "query_mask": lq}, lcfg))
+    assert status_names(out["status"])[0] == "mask_too_small" and not out["valid"][0]
+    assert np.all(np.isfinite(out["T_query"]))
+    # the threshold is the config's, a value of the compiled pose program: the masks of these
+    # pairs pass the default, a threshold above their pixel count does not
+    n = int(b["query_mask"].sum((1, 2)).min())
+    assert n >= ORACLE.min_mask_pixels and oracle[1]["valid"].all()
+    n_pose = pl._pose_jit._cache_size()
+    out = jax.device_get(infer(None, b, ORACLE.replace(min_mask_pixels=n + 1)))
+    assert "mask_too_small" in status_names(out["status"])
+    assert pl._pose_jit._cache_size() == n_pose
+    with pytest.raises(ValueError, match="min_mask_pixels"):
+        PipelineConfig(depth="oracle", matcher="sift", min_mask_pixels=0)
+
+
+def test_relative_scale_error_is_estimated_with_the_pose(pairs, oracle):
+    """A query depth 6 % too far (a monocular scale error): with the depth error modelled
+    the pose comes back within 1 degree and the estimated relative scale within 1 % of
+    1 / 1.06; the exact pair gives a scale of 1 within 1 %; one pose program for both (and a
+    second call compiles nothing); never NaN. Exact depth by default models no error."""
+    b, base = oracle
+    assert ORACLE.depth_error == 0.0 and np.all(base["scale_q2r"] == 1.0)
+    cfg = ORACLE.replace(depth_error=0.03)
+    gt = np.stack([p.query.T_m2c for p in pairs])
+    n = pl._pose_jit._cache_size()
+    far = {**b, "query_depth": b["query_depth"] * np.float32(1.06)}
+    out = jax.device_get(infer(None, far, cfg))
+    assert pl._pose_jit._cache_size() == n + 1
+    ex = jax.device_get(infer(None, b, cfg))
+    assert pl._pose_jit._cache_size() == n + 1
+    assert out["valid"].all() and ex["valid"].all()
+    assert np.all(np.isfinite(out["T_query"])) and np.all(np.isfinite(out["scale_q2r"]))
+    assert np.all(angle_deg(out["T_query"], gt) < 1.0)
+    np.testing.assert_allclose(out["scale_q2r"], 1 / 1.06, rtol=0.01)
+    np.testing.assert_allclose(ex["scale_q2r"], 1.0, rtol=0.01)
+    # the reference's metric anchors the query: the translation is the true one (the rigid
+    # stage alone would put the query ~6 % of its distance off along the rays)
+    te = np.linalg.norm(out["T_query"][:, :3, 3] - gt[:, :3, 3], axis=-1)
+    dist = np.linalg.norm(gt[:, :3, 3], axis=-1)
+    assert np.all(te < 0.01 * dist)
+    rigid = jax.device_get(infer(None, far, ORACLE))
+    te_rigid = np.linalg.norm(rigid["T_query"][:, :3, 3] - gt[:, :3, 3], axis=-1)
+    assert np.all(te_rigid > 2 * te)

@@ -234,3 +234,86 @@ def test_span_ratio_line_patch_and_object():
     assert float(_span_ratio(obj, near, allv)) < 0.15
     line = np.abs(obj[:, 1]) + np.abs(obj[:, 2]) < 0.01          # a thin rod along x
     assert float(_span_ratio(obj, line, allv)) < 0.05
+
+
+_refine = jax.jit(pose.refine_similarity, static_argnames=("max_scale", "pixel_sigma",
+                                                           "point_sigma", "iters",
+                                                           "epipolar_sigma"))
+
+
+def _similarity_problem(seed, n=48, slots=64, s_true=0.95, tilt_deg=0.0):
+    """Two pinhole views of an object 0.45 m away: the query's points ``src`` (its depth
+    off by ``1 / s_true``: ``s_true * src`` are the true points) and the reference's
+    ``dst`` (optionally tilted by ``tilt_deg`` about its centroid, as a smooth depth
+    distortion tilts a face), their exact pixels, padded from ``n`` to ``slots`` with
+    garbage in the padding (weight 0)."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[600.0, 0, 128], [0, 600.0, 128], [0, 0, 1]])
+    X = rng.uniform(-0.06, 0.06, (n, 3)) + [0, 0, 0.45]          # query camera frame
+    R = Rotation.from_euler("y", 35, degrees=True).as_matrix()
+    c = np.array([0, 0, 0.45])
+    t = c - R @ c + np.array([0.01, -0.02, 0.0])                # orbit the object
+    Y = X @ R.T + t                                             # reference camera frame
+    uv_q = X[:, :2] / X[:, 2:] * 600 + 128
+    uv_r = Y[:, :2] / Y[:, 2:] * 600 + 128
+    src = X / s_true
+    dst = Y.copy()
+    if tilt_deg:
+        Rt = Rotation.from_euler("x", tilt_deg, degrees=True).as_matrix()
+        m = dst.mean(0)
+        dst = (dst - m) @ Rt.T + m
+    pad = lambda a: np.r_[a, rng.normal(size=(slots - n, a.shape[1]))].astype(np.float32)
+    w = (np.arange(slots) < n).astype(np.float32)
+    T0 = np.eye(4)
+    T0[:3, :3] = Rotation.from_euler("y", 31, degrees=True).as_matrix()    # 4 degrees off
+    T0[:3, 3] = t + 0.01
+    T_true = np.eye(4)
+    T_true[:3, :3], T_true[:3, 3] = R, t
+    return (T0.astype(np.float32), pad(src), pad(dst), w, pad(uv_q), pad(uv_r),
+            K.astype(np.float32), T_true)
+
+
+def test_refine_similarity_recovers_scale_and_rotation():
+    """A relative scale of 0.95 and a start 4 degrees off: the similarity comes back within
+    0.1 degree and 0.1 % of the scale; padded slots (weight 0, garbage points) change
+    nothing; a face tilted by a distorted depth moves the rotation far less with the pixels
+    than without them; fewer than 6 correspondences leave the pose as it was."""
+    T0, src, dst, w, uq, ur, K, T_true = _similarity_problem(0)
+    T, s, ok = (np.asarray(a) for a in _refine(T0, src, dst, w, uq, ur, K, K,
+                                                 depth_error=0.03))
+    assert bool(ok) and np.all(np.isfinite(T))
+    assert angle_deg(T, T_true) < 0.1 and abs(float(s) - 0.95) < 0.001
+    np.testing.assert_allclose(T[:3, 3], T_true[:3, 3], atol=5e-4)
+    # the padding's garbage is never read
+    T0b, srcb, dstb, wb, uqb, urb, _, _ = _similarity_problem(0)
+    srcb[48:] *= 7.0
+    urb[48:] += 50.0
+    Tb, sb, _ = _refine(T0b, srcb, dstb, wb, uqb, urb, K, K, depth_error=0.03)
+    np.testing.assert_array_equal(np.asarray(Tb), T)
+    # a 5-degree tilt of the reference face: the pixels hold the rotation
+    T0, src, dst, w, uq, ur, K, T_true = _similarity_problem(1, tilt_deg=5.0)
+    T, s, ok = _refine(T0, src, dst, w, uq, ur, K, K, depth_error=0.03)
+    Tp, _, _ = _refine(T0, src, dst, w, uq, ur, K, K, depth_error=0.03, pixel_sigma=1e3,
+                       epipolar_sigma=1e3)                      # pixels all but ignored
+    # (the reference points reprojected into the query carry the tilt; the query points
+    # reprojected into the reference and the epipolar residuals do not: it about halves)
+    assert bool(ok) and angle_deg(T, T_true) < 0.6 * angle_deg(Tp, T_true)
+    # too few correspondences: unchanged, scale 1, not ok
+    w5 = (np.arange(64) < 5).astype(np.float32)
+    T, s, ok = _refine(T0, src, dst, w5, uq, ur, K, K, depth_error=0.03)
+    assert not bool(ok) and float(s) == 1.0
+    np.testing.assert_array_equal(np.asarray(T), T0)
+    # the scale stays within its bound
+    T0, src, dst, w, uq, ur, K, T_true = _similarity_problem(2, s_true=0.7)
+    _, s, ok = _refine(T0, src, dst, w, uq, ur, K, K, depth_error=0.03, max_scale=0.15)
+    assert bool(ok) and 1 / 1.15 - 1e-5 <= float(s) <= 1.15 + 1e-5
+
+
+def test_depth_aware_threshold():
+    assert float(pose.depth_aware_threshold(0.01, 0.0, 0.5, 0.45)) == np.float32(0.01)
+    np.testing.assert_allclose(float(pose.depth_aware_threshold(0.01, 0.03, 0.5, 0.4)),
+                               np.hypot(0.01, 0.006), rtol=1e-6)
+    for bad in (dict(max_scale=1.0), dict(max_scale=-0.1), dict(pixel_sigma=0.0),
+                dict(epipolar_sigma=0.0), dict(depth_error_gain=-1.0)):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            pose.RansacConfig(**bad)

@@ -108,8 +108,11 @@ def run():
                              num_slots=256, depth_fusion="add", winograd=False)
     lparams = convert_loftr({k: v.numpy() for k, v in loftr_ref.state_dict().items()}, lcfg)
     params = {**depth_params, "matcher": lparams}
+    # the paper's pose stage (match-only RANSAC on the back-projected matches): the depth-error
+    # model of the learned path's default (depth_error 0.03, beyond the paper) is off here
     cfg = PipelineConfig(depth="learned", matcher="loftr", depth_model=mcfg, loftr=lcfg,
-                         crop_size=CROP, ransac=RansacConfig(inlier_threshold=0.2), verify=None)
+                         crop_size=CROP, ransac=RansacConfig(inlier_threshold=0.2), verify=None,
+                         depth_error=0.0)
     batch = _batch()
     out = jax.device_get(infer(params, batch, cfg))
     t1 = time.perf_counter()

@@ -84,8 +84,8 @@ class PipelineConfig:
       (a fraction of the depth; :func:`singref6d_jax.correspondence.pose_from_matches`):
       inlier threshold and dense-check tolerance grow with it, and a valid pose is refined
       as a bounded similarity (relative scale, returned as ``scale_q2r``) with the matches'
-      reprojection residuals beside the 3-D ones. ``None`` (default): 0 for ``depth="oracle"``
-      (exact depth: none of it runs) and :data:`LEARNED_DEPTH_ERROR` (0.03) for
+      reprojection and epipolar residuals beside the 3-D ones. ``None`` (default): 0 for
+      ``depth="oracle"`` (exact depth: none of it runs) and :data:`LEARNED_DEPTH_ERROR` (0.03) for
       ``depth="learned"`` (the paper's fine-tuned depth: Abs.Rel. 3.9 % on Toyota-Light).
       Give it for depth from elsewhere (e.g. an oracle path fed predicted depth).
     min_mask_pixels: a pair whose query or reference mask (full frame) has fewer pixels than

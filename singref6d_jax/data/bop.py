@@ -38,7 +38,8 @@ e.g. ``test_primesense`` -> ``("test", "primesense")``).
 a JSON file of one) or a ``"name"`` field of the ``models_info.json`` entry; else None.
 
 Everything is checked while indexing (files exist, fields present and well-formed, object
-ids known to ``models_info.json``); errors name the file and the field. Images present in
+ids known to ``models_info.json``; the JSON entries are parsed by :mod:`.bop_json`, which
+the command line shares); errors name the file and the field. Images present in
 the image folder without an entry in ``scene_gt.json`` are counted in ``counts`` (not
 indexed). Toyota-Light: each scene has its own lighting, so "different scene" = "different
 lighting" for the pair builder.
@@ -46,16 +47,17 @@ lighting" for the pair builder.
 
 from __future__ import annotations
 
-import json
 import os
 from typing import Mapping, Sequence
 
 import numpy as np
 
+from singref6d_jax.data import bop_json
 from singref6d_jax.data.base import (DatasetError, Frame, FrameRecord, InstanceRecord,
                                      MissingFileError, ObjectInfo, build_frame,
                                      check_rotation, read_depth_raw, read_mask, read_rgb,
                                      require_file)
+from singref6d_jax.data.bop_json import PINHOLE_CAM_MODELS
 
 __all__ = ["BOPDataset", "load_models_info", "load_obj_names", "split_folder_parts",
            "camera_matrix", "PINHOLE_CAM_MODELS", "DATASET_EXTENSIONS"]
@@ -65,34 +67,11 @@ _IMG_EXT = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 # or .jpg for PBR renders, which the probe finds). Used to break ties between files.
 DATASET_EXTENSIONS = {"itodd": {"gray": ".tif", "depth": ".tif"},
                       "itoddmv": {"gray": ".tif", "depth": ".tif"}}
-# BOP24 cam_model projection types that are a plain pinhole (params fx, fy, cx, cy)
-PINHOLE_CAM_MODELS = ("pinhole", "linear", "cameramodeltype.linear")
 
 
 def _load_json(path: str, what: str):
     require_file(path, what)
-    try:
-        with open(path) as f:
-            return json.load(f)
-    except json.JSONDecodeError as e:
-        raise DatasetError(f"{path}: invalid JSON ({e})") from None
-
-
-def _int_key(k, path: str, what: str) -> int:
-    try:
-        return int(k)
-    except (TypeError, ValueError):
-        raise DatasetError(f"{path}: key {k!r} is not an integer {what}") from None
-
-
-def _numbers(v, n: int, path: str, field: str) -> np.ndarray:
-    try:
-        a = np.asarray(v, np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        a = None
-    if a is None or a.size != n or not np.all(np.isfinite(a)):
-        raise DatasetError(f"{path}: field {field}: got {v!r:.80}, expected {n} finite numbers")
-    return a
+    return bop_json.load_json(path, path)
 
 
 def split_folder_parts(split: str) -> tuple[str, str | None]:
@@ -116,8 +95,7 @@ def load_obj_names(obj_names) -> dict[int, str]:
         raise DatasetError(f"{where}: got {type(obj_names).__name__}, expected a mapping "
                            "{obj_id: name}")
     out = {}
-    for k, v in obj_names.items():
-        oid = _int_key(k, where, "obj_id")
+    for oid, v in bop_json.by_id(obj_names, where, "obj_id").items():
         if not isinstance(v, str) or not v.strip():
             raise DatasetError(f"{where}: obj_id {oid}: name {v!r}, expected a non-empty "
                                "string")
@@ -132,20 +110,20 @@ def load_models_info(models_dir: str, obj_names=None) -> dict[int, ObjectInfo]:
     path = os.path.join(models_dir, "models_info.json")
     info = _load_json(path, "BOP models_info.json")
     names = load_obj_names(obj_names)
-    if not isinstance(info, dict):
-        raise DatasetError(f"{path}: expected a JSON object keyed by obj_id")
     out = {}
-    for k, v in info.items():
-        oid = _int_key(k, path, "obj_id")
+    for oid, v in bop_json.by_id(info, path, "obj_id").items():
         where = f"obj_id {oid}"
+        at = f"{path}: {where}: field"
         if not isinstance(v, dict) or "diameter" not in v:
             raise DatasetError(f"{path}: {where}: missing field 'diameter'")
-        diam = float(_numbers(v["diameter"], 1, path, f"{where} diameter")[0]) / 1000.0
+        diam = float(bop_json.numbers(v["diameter"], 1, f"{at} diameter", "1 number (mm)")[0]
+                     ) / 1000.0
         if diam <= 0:
             raise DatasetError(f"{path}: {where}: diameter {diam * 1000} mm, expected > 0")
         disc = []
         for j, s in enumerate(v.get("symmetries_discrete", [])):
-            M = _numbers(s, 16, path, f"{where} symmetries_discrete[{j}]").reshape(4, 4).copy()
+            M = bop_json.numbers(s, 16, f"{at} symmetries_discrete[{j}]",
+                                 "16 numbers (4x4 row-major, mm)").reshape(4, 4).copy()
             M[:3, :3] = check_rotation(M[:3, :3], f"{path}: {where} symmetries_discrete[{j}]")
             M[:3, 3] /= 1000.0
             disc.append(M)
@@ -154,8 +132,10 @@ def load_models_info(models_dir: str, obj_names=None) -> dict[int, ObjectInfo]:
             if not isinstance(s, dict) or "axis" not in s or "offset" not in s:
                 raise DatasetError(f"{path}: {where}: symmetries_continuous[{j}] needs "
                                    "fields 'axis' and 'offset'")
-            axis = _numbers(s["axis"], 3, path, f"{where} symmetries_continuous[{j}].axis")
-            off = _numbers(s["offset"], 3, path, f"{where} symmetries_continuous[{j}].offset")
+            axis = bop_json.numbers(s["axis"], 3, f"{at} symmetries_continuous[{j}].axis",
+                                    "3 numbers")
+            off = bop_json.numbers(s["offset"], 3, f"{at} symmetries_continuous[{j}].offset",
+                                   "3 numbers (mm)")
             if np.linalg.norm(axis) < 1e-12:
                 raise DatasetError(f"{path}: {where}: symmetries_continuous[{j}].axis is zero")
             cont.append({"axis": axis.tolist(), "offset": (off / 1000.0).tolist()})
@@ -174,43 +154,10 @@ def load_models_info(models_dir: str, obj_names=None) -> dict[int, ObjectInfo]:
 
 
 def camera_matrix(cam, path: str, where: str) -> np.ndarray:
-    """float64 ``[3, 3]`` K of one ``scene_camera`` entry: ``cam_K`` (BOP19) or a pinhole
-    BOP24 ``cam_model`` (``projection_params`` ``fx, fy, cx, cy``; further parameters must
-    be zero). Raises :class:`DatasetError` naming ``path`` for both fields at once, a
-    non-pinhole model (fisheye, Kannala-Brandt, spherical, ...) or a malformed matrix."""
-    if "cam_K" in cam and "cam_model" in cam:
-        raise DatasetError(f"{path}: {where}: has both 'cam_K' and 'cam_model', expected one")
-    if "cam_K" in cam:
-        K = _numbers(cam["cam_K"], 9, path, f"{where} cam_K").reshape(3, 3)
-    elif "cam_model" in cam:
-        m = cam["cam_model"]
-        if not isinstance(m, dict) or "projection_model_type" not in m or \
-                "projection_params" not in m:
-            raise DatasetError(f"{path}: {where}: cam_model (BOP24 camera format) needs "
-                               "fields 'projection_model_type' and 'projection_params'")
-        kind = str(m["projection_model_type"])
-        if kind.lower() not in PINHOLE_CAM_MODELS:
-            raise DatasetError(
-                f"{path}: {where}: cam_model projection_model_type {kind!r} (BOP24 camera "
-                "format) is not a pinhole model and cannot be represented by a 3x3 K; "
-                "supported: 'Pinhole', 'Linear', 'CameraModelType.LINEAR' (params fx, fy, "
-                "cx, cy); undistort the images to a pinhole camera first")
-        try:
-            pp = np.asarray(m["projection_params"], np.float64).reshape(-1)
-        except (TypeError, ValueError):
-            pp = np.zeros(0)
-        if pp.size < 4 or not np.all(np.isfinite(pp)) or np.any(pp[4:] != 0):
-            raise DatasetError(f"{path}: {where}: cam_model projection_params "
-                               f"{m['projection_params']!r:.80}, expected 4 finite numbers "
-                               f"fx, fy, cx, cy for a {kind!r} model")
-        fx, fy, cx, cy = pp[:4]
-        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    else:
-        raise DatasetError(f"{path}: {where}: missing field 'cam_K' (or BOP24 'cam_model')")
-    if abs(K[0, 0] * K[1, 1]) < 1e-12 or abs(K[2, 2] - 1) > 1e-6:
-        raise DatasetError(f"{path}: {where}: camera matrix {K.tolist()} is not a valid "
-                           "intrinsic matrix")
-    return K
+    """float64 ``[3, 3]`` K of one ``scene_camera`` entry (``cam_K`` or a pinhole BOP24
+    ``cam_model``): :func:`singref6d_jax.data.bop_json.camera_matrix`, its errors naming
+    ``path`` and ``where``."""
+    return bop_json.camera_matrix(cam, f"{path}: {where}")
 
 
 def _index_images(d: str, prefer: str | None) -> dict[int, str]:
@@ -337,13 +284,10 @@ class BOPDataset:
         infos = _load_json(p_info, "") if os.path.exists(p_info) else None
         if infos is None:
             self.counts["scenes_without_gt_info"] += 1
-        for p, obj in ((p_cam, cams), (p_gt, gts), (p_info, infos)):
-            if obj is not None and not isinstance(obj, dict):
-                raise DatasetError(f"{p}: expected a JSON object keyed by im_id")
-        cams = {_int_key(k, p_cam, "im_id"): v for k, v in cams.items()}
-        gts = {_int_key(k, p_gt, "im_id"): v for k, v in gts.items()}
+        cams = bop_json.by_id(cams, p_cam, "im_id")
+        gts = bop_json.by_id(gts, p_gt, "im_id")
         if infos is not None:
-            infos = {_int_key(k, p_info, "im_id"): v for k, v in infos.items()}
+            infos = bop_json.by_id(infos, p_info, "im_id")
         rgb_dir, modality = paths["img"], paths["modality"]
         depth_dir = require_file(paths["depth"], f"scene {sid} depth directory")
         rgb_files = _index_images(rgb_dir, self._exts.get(modality))
@@ -353,15 +297,8 @@ class BOPDataset:
             where = f"im_id {im}"
             if im not in cams:
                 raise DatasetError(f"{p_cam}: {where}: missing (listed in {p_gt})")
-            cam = cams[im]
-            if not isinstance(cam, dict):
-                raise DatasetError(f"{p_cam}: {where}: expected an object with cam_K")
-            K = camera_matrix(cam, p_cam, where)
-            if "depth_scale" not in cam:
-                raise DatasetError(f"{p_cam}: {where}: missing field 'depth_scale'")
-            dscale = float(_numbers(cam["depth_scale"], 1, p_cam, f"{where} depth_scale")[0])
-            if dscale <= 0:
-                raise DatasetError(f"{p_cam}: {where}: depth_scale {dscale}, expected > 0")
+            K, dscale = bop_json.scene_camera_entry(cams[im], f"{p_cam}: {where}",
+                                                    require_depth_scale=True)
             if im not in rgb_files:
                 raise MissingFileError(f"{rgb_dir}: missing image {im:06d} (any of "
                                        f"{', '.join(_IMG_EXT)}) for {where} listed in {p_gt}")
@@ -384,20 +321,12 @@ class BOPDataset:
             insts = []
             for g, a in enumerate(anns):
                 gw = f"{where} gt {g}"
-                if not isinstance(a, dict):
-                    raise DatasetError(f"{p_gt}: {gw}: expected an object")
-                for fld in ("obj_id", "cam_R_m2c", "cam_t_m2c"):
-                    if fld not in a:
-                        raise DatasetError(f"{p_gt}: {gw}: missing field {fld!r}")
-                oid = a["obj_id"]
-                if not isinstance(oid, int) or isinstance(oid, bool):
-                    raise DatasetError(f"{p_gt}: {gw}: obj_id {oid!r} is not an integer")
+                oid, R, t_mm = bop_json.scene_gt_entry(a, f"{p_gt}: {gw}")
                 if oid not in self.objects:
                     raise DatasetError(f"{p_gt}: {gw}: unknown obj_id {oid} (models_info.json "
                                        f"lists {sorted(self.objects)})")
-                R = check_rotation(_numbers(a["cam_R_m2c"], 9, p_gt, f"{gw} cam_R_m2c")
-                                   .reshape(3, 3), f"{p_gt}: {gw} cam_R_m2c")
-                t = _numbers(a["cam_t_m2c"], 3, p_gt, f"{gw} cam_t_m2c") / 1000.0
+                R = check_rotation(R, f"{p_gt}: {gw} cam_R_m2c")
+                t = t_mm / 1000.0
                 T = np.eye(4)
                 T[:3, :3], T[:3, 3] = R, t
                 vf, ex = None, {}
@@ -405,10 +334,13 @@ class BOPDataset:
                     e = info[g]
                     if not isinstance(e, dict) or "visib_fract" not in e:
                         raise DatasetError(f"{p_info}: {gw}: missing field 'visib_fract'")
-                    vf = float(_numbers(e["visib_fract"], 1, p_info, f"{gw} visib_fract")[0])
+                    vf = float(bop_json.numbers(e["visib_fract"], 1,
+                                                f"{p_info}: {gw}: field visib_fract",
+                                                "1 number")[0])
                     if "bbox_visib" in e:
-                        ex["bbox_visib"] = _numbers(e["bbox_visib"], 4, p_info,
-                                                    f"{gw} bbox_visib").astype(int).tolist()
+                        ex["bbox_visib"] = bop_json.numbers(
+                            e["bbox_visib"], 4, f"{p_info}: {gw}: field bbox_visib",
+                            "4 numbers (x, y, w, h)").astype(int).tolist()
                 mpath = os.path.join(paths["mask"], f"{im:06d}_{g:06d}.png")
                 if not os.path.exists(mpath):
                     if require_masks:

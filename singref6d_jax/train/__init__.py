@@ -18,7 +18,8 @@ encoder and DPT head are frozen. One concept per module:
 ``checkpoint`` :class:`Checkpointer` (Orbax, atomic, newest complete step restores)
 ``logging``    :class:`MetricsLogger`, :class:`StepLog`, :func:`plot_loss_curve`
 ``evaluation`` depth metrics of a state over a dataset
-``models``     :class:`ModelSpec`, :func:`singref_model`, :func:`build_model`
+``spec``       :class:`ModelSpec`, what a model factory gives the trainer
+``models``     :func:`singref_model`, :func:`build_model` (and :class:`ModelSpec` re-exported)
 ``standin``    :func:`tiny_model`, the two-conv smoke-test stand-in (``--model tiny``)
 ``loop``       :func:`run`: orchestration only
 ``cli``        :func:`main` (``scripts/train.py``) and :func:`setup_process` (process-wide

@@ -1,6 +1,7 @@
-"""Model factories for the trainer: :class:`ModelSpec` (``apply``, ``params``, trainable
-filter, name, exportable config), :func:`singref_model` (SingRef6D's depth model) and
-:func:`build_model` (the model a :class:`TrainConfig` names).
+"""Model factories for the trainer: :func:`singref_model` (SingRef6D's depth model) and
+:func:`build_model` (the model a :class:`TrainConfig` names), each giving a
+:class:`ModelSpec` (``apply``, ``params``, trainable filter, name, exportable config;
+defined in :mod:`.spec`, re-exported here).
 
 ``apply(params, rgb) -> depth``: ``params`` the full nested-dict tree, ``rgb`` uint8
 ``[B, H, W, 3]`` (RGB), ``depth`` float32 ``[B, H, W]`` metres at the input resolution
@@ -11,30 +12,14 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
-from typing import Any, Callable, Mapping
+from typing import Mapping
 
 import jax
 
 from singref6d_jax.train.config import ModelConfig, TrainConfig
+from singref6d_jax.train.spec import ModelSpec
 
 __all__ = ["ModelSpec", "singref_model", "build_model"]
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class ModelSpec:
-    """A model for the trainer.
-
-    Attributes:
-      apply: ``apply(params, rgb uint8 [B, H, W, 3]) -> depth float32 [B, H, W]`` metres.
-      params: full nested-dict parameter tree (``{"depth": ..., "scaler": ...}``).
-      trainable: filter on ``"/"`` paths (callable or regex), ``None`` = the ``scaler``
-        subtree. name: for logs. config: JSON-able model config for the exported sidecar.
-    """
-    apply: Callable
-    params: Mapping
-    trainable: Any = None
-    name: str = "model"
-    config: Mapping = dataclasses.field(default_factory=dict)
 
 
 def singref_model(mcfg, key: jax.Array, *, depth_params: Mapping | None = None,

@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from singref6d_jax.train.models import ModelSpec
+from singref6d_jax.train.spec import ModelSpec
 
 __all__ = ["tiny_model"]
 

@@ -24,7 +24,16 @@ seeded, converted through our converters), the same synthetic pairs and 256x256 
   ``torch.autocast("cpu", dtype=torch.bfloat16)`` and ours with ``precision="bfloat16"``
   (the CPU model, its flags and what ``"auto"`` picks are printed first).
 
+* devices: ``--devices 1 2 4`` instead measures data-parallel inference (issue #31): the
+  product's default pose stage (oracle depth + SIFT + the verified RANSAC, 256 crops) on a
+  batch of ``--per-device`` pairs per device, sharded over 1, 2, 4 devices (forced host
+  devices on CPU, one subprocess per count; the real devices on a GPU machine), pairs per
+  second and whether every output equals the one-device run of each device's rows. On CPU
+  the devices of one process run their rows one after another (they share its cores), so
+  this is a correctness and overhead figure there, not a speed-up.
+
     .venv/bin/python benchmarks/bench_pipeline.py [--repeats 2] [--batch 1 8] [--precisions f32,bf16]
+    .venv/bin/python benchmarks/bench_pipeline.py --devices 1 2 4 [--per-device 2]
 """
 
 from __future__ import annotations
@@ -84,7 +93,15 @@ def main(argv=None):
     ap.add_argument("--precisions", default="f32",
                     help="f32 and/or bf16 (bf16: the reference under torch.autocast(bfloat16), "
                          "ours with PipelineConfig(precision='bfloat16'))")
+    ap.add_argument("--devices", type=int, nargs="+", default=None,
+                    help="measure data-parallel inference on these device counts instead")
+    ap.add_argument("--per-device", type=int, default=2, help="pairs per device (--devices)")
+    ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    if a.worker is not None:
+        return _devices_worker(a.worker, a.per_device, a.repeats)
+    if a.devices is not None:
+        return _devices(a)
 
     import jax
     import torch
@@ -179,6 +196,75 @@ def main(argv=None):
                      f"{r['ref_s'] / r['ours_s']:.2f}x, ref/ours-with-cache "
                      f"{r['ref_s'] / (with_cache * r['B'] / 8):.2f}x")
         print(line)
+    return 0
+
+
+def _devices(a) -> int:
+    """``--devices``: one subprocess per device count (the CPU device count is fixed when a
+    process starts; on an accelerator machine the real devices are used)."""
+    import json
+    import os
+    import subprocess
+
+    from testing.machine import report
+
+    print(report())
+    rows = []
+    for n in a.devices:
+        env = dict(os.environ)
+        import jax
+
+        if jax.default_backend() == "cpu":
+            env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") +
+                                f" --xla_force_host_platform_device_count={n}").strip()
+        p = subprocess.run([sys.executable, __file__, "--worker", str(n), "--per-device",
+                            str(a.per_device), "--repeats", str(a.repeats)],
+                           env=env, capture_output=True, text=True)
+        if p.returncode:
+            raise SystemExit(f"--devices {n}: the worker failed:\n{p.stderr[-3000:]}")
+        row = json.loads([l for l in p.stdout.splitlines() if l.startswith("{")][-1])
+        rows.append(row)
+        print(row, flush=True)
+    base = rows[0]["pairs_per_s"]
+    for r in rows:
+        print(f"{r['devices']} {r['platform']} device(s), {r['pairs']} pairs per call: "
+              f"{r['median_s']:.2f} s ({r['pairs_per_s']:.3f} pairs/s, "
+              f"{r['pairs_per_s'] / base:.2f}x the first row; compile {r['compile_s']:.1f} s); "
+              f"outputs equal to the one-device run of each device's rows: {r['equal']}")
+    return 0
+
+
+def _devices_worker(n: int, per_device: int, repeats: int) -> int:
+    """One device count: the sharded call vs the one-device calls on each device's rows."""
+    import json
+
+    import jax
+
+    from singref6d_jax import sharding as shd
+    from singref6d_jax.pipeline import PipelineConfig, infer
+
+    if jax.device_count() < n:
+        raise SystemExit(f"--devices {n}: this machine has {jax.device_count()} devices")
+    cfg = PipelineConfig(depth="oracle", matcher="sift")
+    pairs = _pairs(n * per_device, hw=(240, 320))
+    batch = _batch(pairs)
+    batch.update(query_depth=np.stack([p.query.depth for p in pairs]),
+                 ref_depth=np.stack([p.ref.depth for p in pairs]))
+    mesh = shd.make_mesh(n)
+    sharded = shd.shard_batch(batch, mesh)
+    med, first = _time(lambda: infer(None, sharded, cfg)["T_query"], repeats)
+    got = shd.gather(infer(None, sharded, cfg))
+    keys = jax.random.split(batch["key"], n * per_device)
+    equal = True
+    for d in range(n):
+        rows = slice(d * per_device, (d + 1) * per_device)
+        one = jax.device_get(infer(None, {**{k: v[rows] for k, v in batch.items() if k != "key"},
+                                          "pair_keys": keys[rows]}, cfg))
+        equal &= all(np.array_equal(x, y[rows]) for x, y in
+                     zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(got)))
+    print(json.dumps({"devices": n, "platform": jax.devices()[0].platform,
+                      "pairs": n * per_device, "median_s": med, "compile_s": first - med,
+                      "pairs_per_s": n * per_device / med, "equal": bool(equal)}))
     return 0
 
 

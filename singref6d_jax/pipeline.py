@@ -30,7 +30,9 @@ to an uncached one. SIFT runs on the host (OpenCV) between the encoding and the 
 
 A reference can be encoded once (:func:`encode_reference`) and reused for many queries:
 its crop, crop depth and (for LoFTR) backbone features are cached, so it is
-depth-estimated once.
+depth-estimated once. A batch sharded over a ``"data"`` mesh of devices (and processes)
+runs data-parallel, each device's rows as a one-device call on them
+(:mod:`singref6d_jax.sharding`).
 """
 
 from __future__ import annotations
@@ -43,12 +45,15 @@ from typing import Any, Mapping, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import PartitionSpec as P
 
+from singref6d_jax.batch import check_key, check_pair_keys, program_key, validate_batch
 from singref6d_jax.correspondence import pose_from_matches
-from singref6d_jax.geometry import check_intrinsics, check_rigid_pose
+from singref6d_jax.geometry import check_rigid_pose
 from singref6d_jax.matching.padded import Matches
 from singref6d_jax.matching.sift import SiftConfig, sift_match
 from singref6d_jax import precision as _precision
+from singref6d_jax import sharding as _sh
 from singref6d_jax import status as st
 from singref6d_jax.pose import RansacConfig
 from singref6d_jax.verify import VerifyConfig, split_thresholds
@@ -151,105 +156,6 @@ class PipelineConfig:
         return dataclasses.replace(self, **kw)
 
 
-# ----------------------------------------------------------------------------- validation
-
-def _req(batch, key, where="batch"):
-    if key not in batch or batch[key] is None:
-        raise ValueError(f"{where}: missing key {key!r}, expected it in the batch dict")
-    return batch[key]
-
-
-def validate_batch(batch: Mapping, cfg: PipelineConfig, *, with_query: bool = True,
-                   with_ref: bool = True) -> dict:
-    """Check shapes/dtypes of a batch dict (host side) and return it as NumPy arrays.
-
-    Required: ``query_rgb``/``ref_rgb`` uint8 ``[B, H, W, 3]`` (the two sizes may differ),
-    ``query_mask``/``ref_mask`` bool ``[B, H, W]``, ``K_query``/``K_ref`` ``[B, 3, 3]``,
-    ``T_ref`` ``[B, 4, 4]``. Optional: ``query_depth``/``ref_depth`` float ``[B, H, W]`` metres
-    (required for ``depth="oracle"``; non-finite values are treated as invalid = 0),
-    ``key``: one PRNG key for the batch, ``jax.random.key(seed)`` or
-    ``jax.random.PRNGKey(seed)`` (uint32 ``[2]``), not a bare int seed and not one key per
-    pair (``None``: ``PRNGKey(0)``). Raises ``ValueError`` naming the key, what it got and
-    what was expected.
-    """
-    out: dict = {}
-    sides = ([("query", "K_query")] if with_query else []) + ([("ref", "K_ref")] if with_ref else [])
-    B = None
-    for side, kname in sides:
-        rgb = np.asarray(_req(batch, f"{side}_rgb"))
-        if rgb.ndim != 4 or rgb.shape[-1] != 3:
-            raise ValueError(f"{side}_rgb: got shape {rgb.shape}, expected [B, H, W, 3]")
-        if rgb.dtype != np.uint8:
-            raise ValueError(f"{side}_rgb: got dtype {rgb.dtype}, expected uint8")
-        b, H, W, _ = rgb.shape
-        if b == 0 or H < 8 or W < 8:
-            raise ValueError(f"{side}_rgb: got shape {rgb.shape}, expected a non-empty batch of "
-                             "images at least 8x8")
-        if B is None:
-            B = b
-        elif b != B:
-            raise ValueError(f"{side}_rgb: got batch {b}, expected {B} (inconsistent batch sizes)")
-        mask = np.asarray(_req(batch, f"{side}_mask"))
-        if mask.shape != (B, H, W):
-            raise ValueError(f"{side}_mask: got shape {mask.shape}, expected {(B, H, W)}")
-        if mask.dtype != bool:
-            if not np.issubdtype(mask.dtype, np.integer):
-                raise ValueError(f"{side}_mask: got dtype {mask.dtype}, expected bool")
-            mask = mask != 0
-        K = np.asarray(_req(batch, kname))
-        if K.shape != (B, 3, 3):
-            raise ValueError(f"{kname}: got shape {K.shape}, expected {(B, 3, 3)}")
-        K = check_intrinsics(K, kname)
-        out[f"{side}_rgb"], out[f"{side}_mask"], out[kname] = rgb, mask, K
-        d = batch.get(f"{side}_depth")
-        if d is not None:
-            d = np.asarray(d)
-            if d.shape != (B, H, W):
-                raise ValueError(f"{side}_depth: got shape {d.shape}, expected {(B, H, W)}")
-            if not np.issubdtype(d.dtype, np.floating):
-                raise ValueError(f"{side}_depth: got dtype {d.dtype}, expected float metres")
-            d = np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
-            out[f"{side}_depth"] = d
-        elif cfg.depth == "oracle":
-            raise ValueError(f"{side}_depth: missing, expected [B, H, W] metres for depth='oracle'")
-    if with_ref:
-        T = np.asarray(_req(batch, "T_ref"))
-        if T.shape != (B, 4, 4):
-            raise ValueError(f"T_ref: got shape {T.shape}, expected {(B, 4, 4)}")
-        out["T_ref"] = check_rigid_pose(T, "T_ref")
-    out["key"] = _check_key(batch.get("key"))
-    return out
-
-
-def _check_key(k):
-    """``batch['key']``: ``None`` (the default key is used) or ONE PRNG key, a typed key
-    (``jax.random.key(seed)``, shape ``()``) or a legacy raw key (``jax.random.PRNGKey(seed)``,
-    uint32 of the default implementation's key shape, ``[2]`` for threefry). The pipeline
-    splits it into one key per pair, so a batch of keys is rejected too. Returned as given."""
-    if k is None:
-        return None
-    raw_shape = tuple(jax.random.key_data(jax.random.key(0)).shape)
-    want = (f"one PRNG key for the whole batch: jax.random.key(seed) (a typed key, shape ()) "
-            f"or jax.random.PRNGKey(seed) (uint32 {list(raw_shape)}); it is split into one "
-            "key per pair")
-    dt = getattr(k, "dtype", None)
-    if dt is not None and jax.dtypes.issubdtype(dt, jax.dtypes.prng_key):
-        if tuple(k.shape) != ():
-            raise ValueError(f"batch['key']: got a typed key array of shape {tuple(k.shape)}, "
-                             f"expected {want}")
-        return k
-    if dt is None or not hasattr(k, "shape"):
-        raise ValueError(f"batch['key']: got {type(k).__name__} {k!r}, expected {want}")
-    shape = tuple(k.shape)
-    if dt == np.uint32 and shape == raw_shape:
-        return k
-    if dt == np.uint32 and len(shape) > len(raw_shape) and shape[-len(raw_shape):] == raw_shape:
-        raise ValueError(f"batch['key']: got a batch of raw keys (uint32 {list(shape)}), "
-                         f"expected {want}")
-    raise ValueError(f"batch['key']: got an array of shape {shape} and dtype {dt}, "
-                     f"expected {want}")
-
-
 # ----------------------------------------------------------------------------- stages
 
 def _crop(rgb, mask, K, depth, cfg: PipelineConfig):
@@ -306,10 +212,9 @@ def _gray(rgb):
     return luma(rgb) / 255.0
 
 
-def _solve(key, m: Matches, q, r, T_ref, values, cfg: PipelineConfig):
+def _solve(keys, m: Matches, q, r, T_ref, values, cfg: PipelineConfig):
+    """The pose stage of a batch (traceable): ``keys`` one PRNG key per pair."""
     thresholds = values["verify"]
-    B = T_ref.shape[0]
-    keys = jax.random.split(key, B)
     qp = jax.vmap(lambda k, mm, dq, dr, Kq, Kr, T, mq, mr, gq, gr: pose_from_matches(
         k, mm, dq, dr, Kq, Kr, T, cfg.ransac, mask_q=mq, mask_r=mr, gray_q=gq, gray_r=gr,
         verify=cfg.verify, verify_thresholds=thresholds, depth_error=cfg.depth_error))(
@@ -365,14 +270,31 @@ def _encoding(cfg: PipelineConfig) -> PipelineConfig:
                        depth_error=0.0, min_mask_pixels=64)
 
 
-@partial(jax.jit, static_argnames=("cfg",))
-def _encode_jit(params, rgb, mask, K, depth, cfg):
-    return _encode_side(params, rgb, mask, K, depth, cfg)
+def _per_device(fn, sharding, n_batched: int, n_replicated: int):
+    """``fn`` (arguments: ``n_batched`` batch-first trees, then ``n_replicated`` trees) as it
+    runs on a batch sharded ``sharding``: on each device over the rows it holds, with no
+    communication (``shard_map``; outputs batch-first, sharded alike), so a pair's result
+    never depends on the other rows or the number of devices. ``sharding=None``: ``fn``."""
+    if sharding is None:
+        return fn
+    spec = P(_sh.DATA_AXIS)
+    return jax.shard_map(fn, mesh=sharding.mesh,
+                         in_specs=(spec,) * n_batched + (P(),) * n_replicated,
+                         out_specs=spec, check_vma=False)
 
 
-def _encode(params, rgb, mask, K, depth, cfg):
-    """One side of the batch through the compiled encoding of ``_encoding(cfg)``."""
-    return _encode_jit(params, rgb, mask, K, depth, _encoding(cfg))
+@partial(jax.jit, static_argnames=("cfg", "sharding"))
+def _encode_jit(params, rgb, mask, K, depth, cfg, sharding=None):
+    fn = _per_device(lambda rgb, mask, K, depth, params: _encode_side(params, rgb, mask, K,
+                                                                      depth, cfg),
+                     sharding, 4, 1)
+    return fn(rgb, mask, K, depth, params)
+
+
+def _encode(params, rgb, mask, K, depth, cfg, sharding=None):
+    """One side of the batch through the compiled encoding of ``_encoding(cfg)``
+    (``sharding``: the batch's ``P("data")`` sharding when it is spread over a mesh)."""
+    return _encode_jit(params, rgb, mask, K, depth, _encoding(cfg), sharding)
 
 
 def _pose_program(cfg: PipelineConfig):
@@ -389,17 +311,23 @@ def _pose_program(cfg: PipelineConfig):
     return program, values
 
 
-@partial(jax.jit, static_argnames=("cfg",))
-def _match_jit(params, q_features, r_features, q_mask, r_mask, cfg):
+@partial(jax.jit, static_argnames=("cfg", "sharding"))
+def _match_jit(params, q_features, r_features, q_mask, r_mask, cfg, sharding=None):
     """LoFTR matching of two encoded crop batches (``cfg``: the ``LoFTRConfig``)."""
     from singref6d_jax.models.loftr import loftr
 
-    return loftr.match_encoded(params, cfg, q_features, r_features, q_mask, r_mask)
+    fn = _per_device(lambda qf, rf, qm, rm, p: loftr.match_encoded(p, cfg, qf, rf, qm, rm),
+                     sharding, 4, 1)
+    return fn(q_features, r_features, q_mask, r_mask, params)
 
 
-@partial(jax.jit, static_argnames=("cfg",))
-def _pose_jit(key, m, q, r, T_ref, thresholds, cfg):
-    return _solve(key, m, q, r, T_ref, thresholds, cfg)
+@partial(jax.jit, static_argnames=("cfg", "sharding", "pair_keys"))
+def _pose_jit(key, m, q, r, T_ref, thresholds, cfg, sharding=None, pair_keys=False):
+    """The pose stage; ``key``: one key split into one per pair, or (``pair_keys``) the
+    pairs' own keys."""
+    keys = key if pair_keys else jax.random.split(key, T_ref.shape[0])
+    fn = _per_device(lambda k, m, q, r, T, v: _solve(k, m, q, r, T, v, cfg), sharding, 5, 1)
+    return fn(keys, m, q, r, T_ref, thresholds)
 
 
 def _pose_inputs(enc: dict) -> dict:
@@ -407,16 +335,63 @@ def _pose_inputs(enc: dict) -> dict:
     return {k: v for k, v in enc.items() if k != "features"}
 
 
-def _key(k):
-    """The key the jitted stages get: a raw key of the default implementation, so that
-    ``None``, ``PRNGKey(seed)`` and ``key(seed)`` (same bits) run one compiled program; a
-    typed key of another implementation is passed as it is."""
-    if k is None:
-        return jax.random.PRNGKey(0)
-    if jax.dtypes.issubdtype(k.dtype, jax.dtypes.prng_key) and \
-            jax.random.key_impl(k) == jax.random.key_impl(jax.random.key(0)):
-        return jax.random.key_data(k)
-    return k
+def _validate_sharded(batch: Mapping, cfg: PipelineConfig, mesh, *, ref_only=False,
+                      **kw) -> dict:
+    """:func:`validate_batch` of a batch sharded over ``mesh``: this process's rows are
+    checked on the host and put back as global arrays of the same ``P("data")`` sharding
+    (the key as given)."""
+    arrays = {k: v for k, v in batch.items()
+              if v is not None and k not in ("key", "pair_keys")}
+    first = "query_rgb" if kw.get("with_query", True) else "ref_rgb"
+    if first not in arrays:
+        return validate_batch(batch, cfg, **kw)       # its error names the missing key
+    B = int(arrays[first].shape[0])
+    local = {k: _sh.local_data(v) for k, v in arrays.items()}
+    if ref_only:
+        local["T_ref"] = np.tile(np.eye(4, dtype=np.float32), (len(local["ref_rgb"]), 1, 1))
+    pk = batch.get("pair_keys")
+    if pk is not None:
+        pk = check_pair_keys(_sh.to_host(pk) if not jax.dtypes.issubdtype(
+            pk.dtype, jax.dtypes.prng_key) else pk, B)
+    local = validate_batch({**local, "key": batch.get("key")}, cfg, **kw)
+    if pk is not None and local["key"] is not None:
+        raise ValueError("batch['pair_keys']: got it with batch['key'], expected one of the "
+                         "two (pair_keys gives each pair its own key)")
+    local["pair_keys"] = pk
+    if ref_only:
+        del local["T_ref"]
+    return {k: (_sh.from_local(v, mesh, B) if k not in ("key", "pair_keys") else v)
+            for k, v in local.items()}
+
+
+def _sharded_ref(r: dict, B: int, mesh) -> dict:
+    """A reference cache on the batch's mesh: a cache already sharded on it is kept; a cache
+    of host / one-device arrays (batch 1 or ``B``) is broadcast to ``B`` and sharded."""
+    sh = _sh.data_sharding(mesh)
+
+    def put(a):
+        if isinstance(a, jax.Array) and a.sharding == sh and a.shape[0] == B:
+            return a
+        host = np.asarray(a)
+        return _sh.shard_batch({"x": np.broadcast_to(host, (B,) + host.shape[1:])}, mesh)["x"]
+    return jax.tree_util.tree_map(put, r)
+
+
+def _sift_host(q: dict, r: dict, config: PipelineConfig, mesh) -> Matches:
+    """SIFT (OpenCV, host) on the encoded crops; with a mesh, each process matches the rows of
+    its devices and the matches go back sharded like the batch."""
+    def local(a):
+        return np.asarray(a) if mesh is None else _sh.local_data(a)
+    q_rgb = np.clip(np.round(local(q["rgb"])), 0, 255).astype(np.uint8)
+    r_rgb = np.clip(np.round(local(r["rgb"])), 0, 255).astype(np.uint8)
+    q_mask, r_mask = local(q["mask"]), local(r["mask"])
+    ms = [sift_match(q_rgb[i], r_rgb[i], q_mask[i], r_mask[i], config.sift)
+          for i in range(len(q_rgb))]
+    fields = [np.stack([np.asarray(getattr(x, f)) for x in ms]) for f in Matches._fields]
+    if mesh is None:
+        return Matches(*[jnp.asarray(f) for f in fields])
+    B = int(q["rgb"].shape[0])
+    return Matches(*[_sh.from_local(f, mesh, B) for f in fields])
 
 
 def encode_reference(params: Optional[Mapping], ref_batch: Mapping,
@@ -428,9 +403,20 @@ def encode_reference(params: Optional[Mapping], ref_batch: Mapping,
       params: the param tree (``None`` is fine for ``depth="oracle"``, ``matcher="sift"``).
       ref_batch: ``ref_rgb``, ``ref_mask``, ``K_ref`` (and ``ref_depth`` for oracle depth /
         the depth prior), batch ``B_ref`` (1 to serve any query batch, or equal to it).
+        Arrays sharded over a ``"data"`` mesh (:func:`singref6d_jax.sharding.shard_batch`)
+        are encoded on their devices and the cache comes back sharded alike.
     Returns:
       a dict of arrays (a pytree) to pass as ``infer(..., ref_cache=...)``.
     """
+    mesh = _sh.batch_mesh(ref_batch)
+    if mesh is not None and _one_program_per_process(mesh):
+        return _per_process(lambda p, lb, _: encode_reference(p, lb, config), ref_batch, mesh,
+                            params)
+    if mesh is not None:
+        b = _validate_sharded(ref_batch, config, mesh, ref_only=True, with_query=False)
+        params = None if params is None else _sh.replicate(params, mesh)
+        return _encode(params, b["ref_rgb"], b["ref_mask"], b["K_ref"], b.get("ref_depth"),
+                       config, _sh.data_sharding(mesh))
     b = validate_batch({**ref_batch, "T_ref": np.tile(np.eye(4, dtype=np.float32),
                                                       (len(ref_batch["ref_rgb"]), 1, 1))},
                        config, with_query=False, with_ref=True)
@@ -451,6 +437,15 @@ def infer(params: Optional[Mapping], batch: Mapping, config: PipelineConfig = No
         ``ref_cache`` the ``ref_*`` entries (except ``T_ref``) may be omitted.
       config: :class:`PipelineConfig` (static).
       ref_cache: output of :func:`encode_reference` (batch 1 or ``B``).
+
+      Data parallel: a batch of arrays sharded over a ``"data"`` mesh
+      (:func:`singref6d_jax.sharding.shard_batch`; a multi-process run's global arrays) runs
+      on the mesh's devices and every output comes back sharded alike. Each device's rows
+      give the results of a one-device call on those rows with the keys the batch gives
+      them (``split(key, B)``; ``batch["pair_keys"]``, one key per pair, instead of
+      ``key``): one SPMD program on accelerators, the one-device programs in turn on CPU
+      (:func:`_one_program_per_process`). The parameters are replicated (pass them
+      replicated, :func:`singref6d_jax.sharding.replicate`, to do it once).
     Returns:
       dict: ``T_query`` ``[B, 4, 4]`` (object -> query camera; equals ``T_ref`` where not
       valid), ``T_q2r`` ``[B, 4, 4]`` (identity where not valid; it maps ``scale_q2r``
@@ -473,40 +468,151 @@ def infer(params: Optional[Mapping], batch: Mapping, config: PipelineConfig = No
     """
     if config is None:
         raise ValueError("config: got None, expected a PipelineConfig")
+    mesh = _sh.batch_mesh({k: v for k, v in batch.items()
+                           if ref_cache is None or not k.startswith("ref_")})
+    if ref_cache is not None and mesh is None and _sh.batch_mesh(ref_cache) is not None:
+        raise ValueError("ref_cache: got arrays sharded over a mesh, expected the batch's "
+                         "placement (host data or one device): shard the batch as well "
+                         "(singref6d_jax.sharding.shard_batch)")
+    if mesh is not None and _one_program_per_process(mesh):
+        return _per_process(lambda p, lb, rc: infer(p, lb, config, rc), batch, mesh, params,
+                            ref_cache)
+    validate = validate_batch if mesh is None else partial(_validate_sharded, mesh=mesh)
     if ref_cache is None:
-        b = validate_batch(batch, config)
+        b = validate(batch, config)
     else:
-        b = validate_batch(batch, config, with_ref=False)
-        T = np.asarray(_req(batch, "T_ref"))
-        B = b["query_rgb"].shape[0]
-        if T.shape != (B, 4, 4):
-            raise ValueError(f"T_ref: got shape {T.shape}, expected {(B, 4, 4)}")
-        T = check_rigid_pose(T, "T_ref")
+        b = validate({k: v for k, v in batch.items()
+                      if k != "T_ref" and not k.startswith("ref_")}, config, with_ref=False)
+        T = batch.get("T_ref")
+        B = int(b["query_rgb"].shape[0])
+        if T is None:
+            raise ValueError("batch: missing key 'T_ref', expected it in the batch dict")
+        T = np.asarray(T) if mesh is None else T
+        if tuple(T.shape) != (B, 4, 4):
+            raise ValueError(f"T_ref: got shape {tuple(T.shape)}, expected {(B, 4, 4)}")
+        if mesh is None:
+            b["T_ref"] = check_rigid_pose(T, "T_ref")
+        else:
+            b["T_ref"] = _sh.from_local(check_rigid_pose(_sh.local_data(T), "T_ref"), mesh, B)
         nb = int(ref_cache["depth"].shape[0])
         if nb not in (1, B):
             raise ValueError(f"ref_cache: got batch {nb}, expected 1 or {B} (the query batch)")
-        b["T_ref"] = T
-    key = _key(b["key"])
-    B = b["query_rgb"].shape[0]
-    q_in = (b["query_rgb"], b["query_mask"], b["K_query"], b.get("query_depth"))
+    pair_keys = b["pair_keys"] is not None
+    key = b["pair_keys"] if pair_keys else program_key(b["key"])
+    B = int(b["query_rgb"].shape[0])
     program, thresholds = _pose_program(config)
+    sharding = None
+    if mesh is not None:
+        # data parallel: parameters, key and thresholds on every device, each stage's
+        # outputs kept sharded like the batch
+        sharding = _sh.data_sharding(mesh)
+        params = None if params is None else _sh.replicate(params, mesh)
+    q_in = (b["query_rgb"], b["query_mask"], b["K_query"], b.get("query_depth"))
     # the reference is always encoded by the same compiled program as the query, so a cached
     # reference gives bit-identical results to an uncached one
-    q = _encode(params, *q_in, config)
+    q = _encode(params, *q_in, config, sharding)
     r = ref_cache if ref_cache is not None else _encode(
-        params, b["ref_rgb"], b["ref_mask"], b["K_ref"], b.get("ref_depth"), config)
+        params, b["ref_rgb"], b["ref_mask"], b["K_ref"], b.get("ref_depth"), config, sharding)
     # a batch-1 cache is broadcast here, outside the jit: the programs are those of an
     # uncached batch, and a cached reference gives the same bits as an uncached one
-    r = _broadcast_ref(r, B)
+    r = _broadcast_ref(r, B) if mesh is None else _sharded_ref(r, B, mesh)
     if config.matcher == "loftr":
         m = _match_jit(params["matcher"], q["features"], r["features"], q["mask"], r["mask"],
-                       config.loftr)
+                       config.loftr, sharding)
     else:
-        # SIFT: host OpenCV matching on the crops
-        q_rgb = np.asarray(jnp.clip(jnp.round(q["rgb"]), 0, 255)).astype(np.uint8)
-        r_rgb = np.asarray(jnp.clip(jnp.round(r["rgb"]), 0, 255)).astype(np.uint8)
-        q_mask, r_mask = np.asarray(q["mask"]), np.asarray(r["mask"])
-        ms = [sift_match(q_rgb[i], r_rgb[i], q_mask[i], r_mask[i], config.sift)
-              for i in range(B)]
-        m = Matches(*[jnp.stack([getattr(x, f) for x in ms]) for f in Matches._fields])
-    return _pose_jit(key, m, _pose_inputs(q), _pose_inputs(r), b["T_ref"], thresholds, program)
+        m = _sift_host(q, r, config, mesh)
+    q, r = _pose_inputs(q), _pose_inputs(r)
+    if mesh is None:
+        return _pose_jit(key, m, q, r, b["T_ref"], thresholds, program, None, pair_keys)
+    return _pose_jit(_sh.replicate(key, mesh), m, q, r, b["T_ref"],
+                     _sh.replicate(thresholds, mesh), program, sharding, pair_keys)
+
+
+def _one_program_per_process(mesh) -> bool:
+    """Whether the devices of this process run their rows of a batch sharded on ``mesh``
+    one after another through the one-device programs (on its first device of the mesh)
+    instead of as one SPMD program (``shard_map``): on CPU meshes. CPU devices of one process
+    share its cores and its one intra-op thread pool, and jaxlib's batched LAPACK kernels
+    (the SVDs of the Procrustes fits, the solves of the refinement) wait on that pool for
+    their own work: devices that run them at the same time can take every thread and wait
+    forever (jaxlib 0.10); running them side by side buys no speed (the same cores); and the
+    one-device programs give every pair the bits of a one-device run, which the SPMD
+    program of the same rows does not on CPU (it differs in the last bits, and RANSAC can
+    amplify that). Processes still run side by side."""
+    return _local_devices(mesh)[0].platform == "cpu"
+
+
+def _local_devices(mesh) -> list:
+    return [d for d in mesh.devices.flat if d.process_index == jax.process_index()]
+
+
+def _to_device(tree, dev):
+    """Array leaves of ``tree`` on ``dev`` alone (a replicated array gives its copy there;
+    host data and other placements are copied)."""
+    def put(x):
+        if isinstance(x, jax.Array):
+            if x.devices() == {dev}:
+                return x
+            if x.sharding.is_fully_replicated and dev in x.devices():
+                return next(sh.data for sh in x.addressable_shards if sh.device == dev)
+            if not x.is_fully_addressable:
+                raise ValueError("params: got arrays sharded over processes, expected "
+                                 "replicated or host parameters")
+        return jax.device_put(np.asarray(x), dev)
+    return jax.tree_util.tree_map(put, tree)
+
+
+def _rows_of(tree, mesh, dev):
+    """This process's rows of every batch-first leaf of a tree sharded on ``mesh``, on
+    ``dev``; leaves not sharded on ``mesh`` (a batch-1 reference cache) are kept."""
+    sh = _sh.data_sharding(mesh)
+    return jax.tree_util.tree_map(
+        lambda a: jax.device_put(_sh.local_data(a), dev)
+        if isinstance(a, jax.Array) and a.sharding == sh else a, tree)
+
+
+def _local_keys(batch: Mapping, B: int, rows: list):
+    """The per-pair keys of this process's rows: ``batch['pair_keys']``'s rows, or the rows
+    of ``split(key, B)`` (the keys the one-device program gives the pairs)."""
+    pk = batch.get("pair_keys")
+    if pk is None:
+        k = program_key(check_key(batch.get("key")))
+        pk = jax.random.split(k, B)
+    else:
+        pk = check_pair_keys(jax.device_get(pk) if not jax.dtypes.issubdtype(
+            getattr(pk, "dtype", np.uint32), jax.dtypes.prng_key) else pk, B)
+    if jax.dtypes.issubdtype(pk.dtype, jax.dtypes.prng_key):
+        return jax.random.wrap_key_data(np.asarray(jax.random.key_data(pk))[rows],
+                                        impl=jax.random.key_impl(pk))
+    return np.asarray(pk)[rows]
+
+
+def _per_process(run, batch: Mapping, mesh, params, ref_cache=None):
+    """``run(params, rows, ref_cache)`` (the one-device pipeline) on the rows of each of this
+    process's devices of ``mesh`` in turn, under its first device of the mesh (one compiled
+    program for all of them); every output leaf goes back sharded like the batch
+    (:func:`_one_program_per_process`)."""
+    arrays = {k: v for k, v in batch.items() if v is not None and k not in ("key", "pair_keys")}
+    first = "query_rgb" if "query_rgb" in arrays else "ref_rgb"
+    if first not in arrays:
+        raise ValueError(f"batch: missing key {first!r}, expected it in the batch dict")
+    B = int(arrays[first].shape[0])
+    rows = _sh.local_rows(mesh, B)
+    devs = _local_devices(mesh)
+    local = {k: _sh.local_data(v) for k, v in arrays.items()}
+    if "query_rgb" in arrays:
+        local["pair_keys"] = _local_keys(batch, B, rows)
+    n = len(rows) // len(devs)                 # rows per device (contiguous, in mesh order)
+    params = None if params is None else _to_device(params, devs[0])
+    cache = None if ref_cache is None else _rows_of(ref_cache, mesh, devs[0])
+
+    def part(tree, i):
+        return jax.tree_util.tree_map(
+            lambda a: a[i * n:(i + 1) * n] if a.shape[0] == len(rows) else a, tree)
+    outs = []
+    with jax.default_device(devs[0]):
+        for i in range(len(devs)):
+            outs.append(jax.device_get(run(params, part(local, i),
+                                           None if cache is None else part(cache, i))))
+    return jax.tree_util.tree_map(
+        lambda *a: _sh.from_local(np.concatenate(a), mesh, B), *outs)

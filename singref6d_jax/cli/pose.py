@@ -102,6 +102,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         "dense-check tolerance grow with it; a relative scale is estimated "
                         "with the pose); default 0.03 with --depth-weights (predicted "
                         "depth), 0 for given depth files")
+    from singref6d_jax.devices import add_device_args
+
+    add_device_args(p, "with --list: run the pairs in batches of N (or all) devices, each pair "
+                       "on one of them; the poses are those of a one-device run (default: "
+                       "one pair at a time on JAX's default device)")
     _add_weight_args(p)
     return p
 
@@ -131,27 +136,26 @@ def run(args, enable_cache=_enable_compilation_cache, load_pipeline=_pipeline) -
     _check_pair_files(items)                  # fail before loading any weights
     if args.models_info:
         read_models_info_box(args.models_info, _ids(items[0])["obj_id"])
+    from singref6d_jax.devices import setup_devices
+
+    devices = setup_devices(args)
     enable_cache()
     import jax
-    from tqdm import tqdm
-
-    from singref6d_jax.pipeline import infer
 
     params, config = load_pipeline(args)
+    posed = (_posed_one_by_one(items, params, config, args) if devices is None
+             else _posed_on_devices(items, params, config, args, devices))
     results = []
-    for k, item in enumerate(tqdm(items, disable=len(items) < 2, desc="pairs")):
-        t0 = time.perf_counter()
-        b = _pair_batch(item, args.depth_scale, config.depth == "oracle")
-        t1 = time.perf_counter()
-        out = jax.block_until_ready(infer(params, b, config))
-        t2 = time.perf_counter()
-        rec = _pose_result(item, out, config, {"read_s": t1 - t0, "infer_s": t2 - t1})
+    for k, (item, b, out, timings) in enumerate(posed):
+        rec = _pose_result(item, out, config, timings)
         results.append(rec)
-        if args.viz:
+        if args.viz and jax.process_index() == 0:
             ib = read_models_info_box(args.models_info, rec["obj_id"]) if args.models_info \
                 else None
             rec["viz"] = str(_write_viz(_viz_path(args.viz, k, bool(args.list)), b, out, rec, ib,
                                         config))
+    if jax.process_index() != 0:
+        return 0                              # process 0 writes and reports
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(results[0] if not args.list else results, indent=2))
     for line in _pose_report(results, bool(args.list)):
@@ -164,6 +168,72 @@ def run(args, enable_cache=_enable_compilation_cache, load_pipeline=_pipeline) -
     if args.viz:
         print("wrote " + ", ".join(r["viz"] for r in results))
     return 0
+
+
+def _posed_one_by_one(items, params, config, args):
+    """``(item, batch, out, timings)`` of each pair, one ``infer`` call each."""
+    import jax
+    from tqdm import tqdm
+
+    from singref6d_jax.pipeline import infer
+
+    for item in tqdm(items, disable=len(items) < 2, desc="pairs"):
+        t0 = time.perf_counter()
+        b = _pair_batch(item, args.depth_scale, config.depth == "oracle")
+        t1 = time.perf_counter()
+        out = jax.block_until_ready(infer(params, b, config))
+        t2 = time.perf_counter()
+        yield item, b, out, {"read_s": t1 - t0, "infer_s": t2 - t1}
+
+
+def _posed_on_devices(items, params, config, args, devices):
+    """As :func:`_posed_one_by_one`, the pairs in batches sharded over a mesh of ``devices``
+    (consecutive pairs of one image size; a short batch padded with its last pair). Each pair
+    gets the key a one-pair call gives it, so the poses are those of a one-device run;
+    ``infer_s`` is the batch's time over its pairs."""
+    import jax
+    from tqdm import tqdm
+
+    from singref6d_jax import sharding as shd
+    from singref6d_jax.pipeline import infer
+
+    mesh = shd.make_mesh(shd.parse_devices(devices))
+    n = mesh.devices.size
+    params = None if params is None else shd.replicate(params, mesh)
+    one_key = np.asarray(jax.random.split(jax.random.PRNGKey(0), 1))   # a one-pair call's key
+    bar = tqdm(total=len(items), disable=len(items) < 2 or jax.process_index() != 0,
+               desc="pairs")
+
+    def flush(group):
+        real = len(group)
+        group = group + [group[-1]] * (n - real)
+        batch = {k: np.concatenate([g[1][k] for g in group]) for k in group[0][1]
+                 if group[0][1][k] is not None}
+        batch["pair_keys"] = np.repeat(one_key, n, axis=0)
+        t0 = time.perf_counter()
+        out = infer(params, shd.shard_batch(batch, mesh), config)
+        out = shd.gather(jax.block_until_ready(out))
+        dt = (time.perf_counter() - t0) / real
+        bar.update(real)
+        for i, (item, b, read_s) in enumerate(group[:real]):
+            yield item, b, jax.tree_util.tree_map(lambda a: a[i:i + 1], out), \
+                {"read_s": read_s, "infer_s": dt}
+
+    group, shape = [], None
+    for item in items:
+        t0 = time.perf_counter()
+        b = _pair_batch(item, args.depth_scale, config.depth == "oracle")
+        read_s = time.perf_counter() - t0
+        sh = (b["query_rgb"].shape, b["ref_rgb"].shape,
+              tuple(sorted(k for k, v in b.items() if v is not None)))
+        if group and (sh != shape or len(group) == n):
+            yield from flush(group)
+            group = []
+        shape = sh
+        group.append((item, b, read_s))
+    if group:
+        yield from flush(group)
+    bar.close()
 
 
 def _write_csv(path, results: list) -> int:

@@ -11,6 +11,7 @@ from typing import Callable
 
 from singref6d_jax.evaluate.loop import SWEEP_PRESETS, run
 from singref6d_jax.evaluate.pairs import DATASETS, PRESETS
+from singref6d_jax.devices import add_device_args, setup_devices
 
 __all__ = ["add_eval_args", "pipeline_from_args", "main"]
 
@@ -140,6 +141,9 @@ def add_eval_args(p):
                    "name, e.g. tyol, itodd)")
     p.add_argument("--min-visib-fract", type=float, default=0.0)
     p.add_argument("--no-progress", action="store_true")
+    add_device_args(p, "run on N devices (or all), --batch-size pairs on each per call; the "
+                       "results are those of a one-device run (default: JAX's default "
+                       "device)")
     return p
 
 
@@ -149,6 +153,7 @@ def main(argv=None) -> dict:
 
     args = add_eval_args(argparse.ArgumentParser(
         description="SingRef6D-JAX evaluation (BOP metrics)")).parse_args(argv)
+    devices = setup_devices(args)
     config, params = pipeline_from_args(args.depth, args.matcher,
                                         depth_weights=args.depth_weights,
                                         scaler_ckpt=args.scaler_ckpt,
@@ -182,4 +187,4 @@ def main(argv=None) -> dict:
                pair_list=args.pair_list, batch_size=args.batch_size, hw=tuple(args.size),
                angles=args.angles, gap_frame=args.gap_frame,
                min_visib_fract=args.min_visib_fract, loader_kwargs=lk,
-               progress=not args.no_progress, depth_noise=args.depth_noise)
+               progress=not args.no_progress, depth_noise=args.depth_noise, devices=devices)

@@ -2,7 +2,7 @@
 times :func:`image_times`), its file name as bop_toolkit parses it (:func:`bop_method_name`,
 :func:`bop_csv_filename`, :func:`result_identity`), the per-pair CSV / JSONL
 (:func:`write_per_pair`) and JSON documents with non-finite numbers as ``null``
-(:func:`write_json`).
+(:func:`write_json`); every file is written whole or not at all (:func:`atomic_open`).
 
 Numbers are written with 9 significant digits (``format(x, ".9g")``); poses are object ->
 camera, ``R`` row-major, ``t`` in millimetres in the BOP CSV (metres in the records).
@@ -10,6 +10,7 @@ camera, ``R`` row-major, ``t`` in millimetres in the BOP CSV (metres in the reco
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -20,9 +21,25 @@ import numpy as np
 
 __all__ = ["BOP_CSV_HEADER", "image_times", "write_bop_csv", "read_bop_csv",
            "bop_method_name", "bop_csv_filename", "result_identity", "write_per_pair",
-           "jsonable", "write_json"]
+           "jsonable", "write_json", "atomic_open", "write_text"]
 
 BOP_CSV_HEADER = ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
+
+
+@contextlib.contextmanager
+def atomic_open(path: str, mode: str = "w", **kw):
+    """``open(path, mode)`` for writing whose file appears under ``path`` only when the
+    block finishes: written as ``path.partial`` next to it, then renamed (``os.replace``,
+    atomic on one file system); on an error or a kill the partial file is all there is, so a
+    result file that exists is complete."""
+    tmp = f"{path}.partial"
+    try:
+        with open(tmp, mode, **kw) as f:
+            yield f
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 def _fmt(x: float) -> str:
@@ -52,7 +69,7 @@ def write_bop_csv(path: str, records: Sequence[Mapping]) -> int:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     times = image_times(records)
     n = 0
-    with open(path, "w", newline="") as f:
+    with atomic_open(path, "w", newline="") as f:
         w = csv.writer(f, lineterminator="\n")
         w.writerow(BOP_CSV_HEADER)
         for r in records:
@@ -189,7 +206,7 @@ def write_per_pair(out_dir: str, records: Sequence[Mapping]) -> tuple[str, str]:
     p_csv = os.path.join(out_dir, "per_pair.csv")
     p_js = os.path.join(out_dir, "per_pair.jsonl")
     tags = sorted({k for r in records for k in r if k.startswith("tag_")})
-    with open(p_csv, "w", newline="") as f:
+    with atomic_open(p_csv, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(list(_PAIR_COLUMNS) + tags)
         for r in records:
@@ -203,15 +220,22 @@ def write_per_pair(out_dir: str, records: Sequence[Mapping]) -> tuple[str, str]:
                         mm(r["add_0.1d"]), mm(r["diameter"]), r["status"],
                         _fmt(r["confidence"]), _fmt(math.degrees(r["re_sym"])),
                         int(r["false_valid"])] + [r.get(t, "") for t in tags])
-    with open(p_js, "w") as f:
+    with atomic_open(p_js, "w") as f:
         for r in records:
             f.write(json.dumps(jsonable(r)) + "\n")
     return p_csv, p_js
 
 
+def write_text(path: str, text: str) -> str:
+    """Write ``text`` to ``path`` (:func:`atomic_open`); returns ``path``."""
+    with atomic_open(path, "w") as f:
+        f.write(text)
+    return path
+
+
 def write_json(path: str, doc: Any) -> str:
     """Write ``doc`` as indented JSON (:func:`jsonable` first: non-finite numbers become
     ``null``, numpy scalars and arrays plain numbers and lists); returns ``path``."""
-    with open(path, "w") as f:
+    with atomic_open(path, "w") as f:
         json.dump(jsonable(doc), f, indent=1)
     return path

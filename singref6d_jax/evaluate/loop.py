@@ -15,7 +15,7 @@ import numpy as np
 
 from singref6d_jax.evaluate.io import (bop_csv_filename, bop_method_name, image_times,
                                        jsonable, result_identity, write_bop_csv, write_json,
-                                       write_per_pair)
+                                       write_per_pair, write_text)
 from singref6d_jax.evaluate.pairs import (PRESETS, EvalSample, SyntheticPairs, _check_n,
                                           open_pairs)
 from singref6d_jax.evaluate.records import (FAILURE_STATUSES, pair_record, summarize_records,
@@ -81,7 +81,7 @@ def _corrupt(samples, batch: dict, noise, seed: int) -> list:
 
 def evaluate_pairs(pairs, config, params=None, *, batch_size: int = 4, seed: int = 0,
                    progress: bool = True, desc: str = "evaluate",
-                   infer_fn: Callable | None = None, depth_noise=None
+                   infer_fn: Callable | None = None, depth_noise=None, mesh=None
                    ) -> tuple[list[dict], dict]:
     """Run ``infer`` over every pair and compute its errors.
 
@@ -99,6 +99,12 @@ def evaluate_pairs(pairs, config, params=None, *, batch_size: int = 4, seed: int
         by ``seed`` and the pair index: the same errors whatever the batch size), while the
         ground truth and the VSD test depth stay the dataset's; each record then holds its
         ``ceiling`` (:func:`~.records.ceiling_pose`). Exact depth (all terms 0) is ``None``.
+      mesh: ``None`` (JAX's default device) or a ``"data"`` mesh of ``n`` devices
+        (:func:`singref6d_jax.sharding.make_mesh`): each call runs ``n`` of the one-device
+        run's batches, one per device (``batch_size`` pairs each, with the keys the
+        one-device run gives them; the parameters replicated once), every process of a
+        multi-process run holding the rows of its devices, and the outputs gathered back to
+        every process. The records are those of the one-device run, in the same order.
     Returns:
       ``(records, counts)``: one dict per attempted pair (identity, reference, geodesic,
       bin, valid, ``status`` (a :data:`~singref6d_jax.status.STATUS_NAMES` name),
@@ -125,19 +131,32 @@ def evaluate_pairs(pairs, config, params=None, *, batch_size: int = 4, seed: int
 
         depth_noise = parse_depth_noise(depth_noise)
         depth_noise = None if depth_noise.exact else depth_noise
+    n_dev = 1
+    if mesh is not None:
+        from singref6d_jax import sharding as shd
+
+        n_dev = mesh.devices.size
+        params = None if params is None else shd.replicate(params, mesh)
     root_key = jax.random.PRNGKey(int(seed))
     records: list[dict] = []
     counts = {"attempted": 0, "valid": 0, "failed": 0, "false_valid": 0,
               "failures_by_status": {n: 0 for n in FAILURE_STATUSES}, "batches": 0,
               "warmup_calls": 0}
     seen_shapes = set()
-    bar = tqdm(total=len(pairs), desc=desc, unit="pair", disable=not progress)
+    bar = tqdm(total=len(pairs), desc=desc, unit="pair",
+               disable=not progress or (mesh is not None and jax.process_index() != 0))
     try:
-        for b, (samples, batch) in enumerate(make_batches(pairs, batch_size)):
-            batch["key"] = jax.random.fold_in(root_key, b)
-            factors = (_corrupt(samples, batch, depth_noise, seed) if depth_noise is not None
-                       else [None] * len(samples))
+        for group in _device_groups(make_batches(pairs, batch_size), n_dev):
+            parts = []
+            for b, samples, batch in group:
+                batch["key"] = jax.random.fold_in(root_key, b)
+                factors = (_corrupt(samples, batch, depth_noise, seed)
+                           if depth_noise is not None else [None] * len(samples))
+                parts.append((samples, batch, factors))
+            batch = parts[0][1]
             shp = (batch["query_rgb"].shape, batch["ref_rgb"].shape)
+            if mesh is not None:
+                batch = shd.shard_batch(_device_batch([p[1] for p in parts], n_dev), mesh)
             if shp not in seen_shapes:
                 jax.block_until_ready(infer_fn(params, batch, config)["T_query"])
                 seen_shapes.add(shp)
@@ -145,21 +164,55 @@ def evaluate_pairs(pairs, config, params=None, *, batch_size: int = 4, seed: int
             t0 = time.perf_counter()
             out = infer_fn(params, batch, config)
             jax.block_until_ready(out["T_query"])
-            dt = (time.perf_counter() - t0) / len(samples)
-            counts["batches"] += 1
-            for i, s in enumerate(samples):
-                rec = pair_record(s, out, i, pairs.eval_model(s.obj_id), dt, factors[i])
-                records.append(rec)
-                counts["attempted"] += 1
-                counts["valid" if rec["valid"] else "failed"] += 1
-                counts["false_valid"] += rec["false_valid"]
-                if not rec["valid"]:
-                    counts["failures_by_status"][rec["status"]] += 1
-            bar.update(len(samples))
+            if mesh is not None:
+                out = shd.gather(out)
+            n_real = sum(len(p[0]) for p in parts)
+            dt = (time.perf_counter() - t0) / n_real
+            for j, (samples, _, factors) in enumerate(parts):
+                counts["batches"] += 1
+                for i, s in enumerate(samples):
+                    rec = pair_record(s, out, j * batch_size + i, pairs.eval_model(s.obj_id),
+                                      dt, factors[i])
+                    records.append(rec)
+                    counts["attempted"] += 1
+                    counts["valid" if rec["valid"] else "failed"] += 1
+                    counts["false_valid"] += rec["false_valid"]
+                    if not rec["valid"]:
+                        counts["failures_by_status"][rec["status"]] += 1
+            bar.update(n_real)
             bar.set_postfix(valid=counts["valid"], failed=counts["failed"])
     finally:
         bar.close()
     return records, counts
+
+
+def _device_groups(batches, n: int):
+    """The one-device batches (:func:`make_batches`), numbered, in groups of up to ``n``
+    consecutive batches of one image shape: one group per call on an ``n``-device mesh."""
+    group, shape = [], None
+    for b, (samples, batch) in enumerate(batches):
+        sh = (batch["query_rgb"].shape, batch["ref_rgb"].shape)
+        if group and (sh != shape or len(group) == n):
+            yield group
+            group = []
+        shape = sh
+        group.append((b, samples, batch))
+    if group:
+        yield group
+
+
+def _device_batch(batches: list, n: int) -> dict:
+    """One batch of ``n`` one-device batches (a short group padded with copies of its last),
+    device ``j`` holding batch ``j`` with the per-pair keys the one-device call gives its
+    pairs (``split(key, batch_size)``): every pair's result is that of the one-device run."""
+    import jax
+
+    batches = batches + [batches[-1]] * (n - len(batches))
+    out = {k: np.concatenate([b[k] for b in batches]) for k in batches[0]
+           if k != "key" and batches[0][k] is not None}
+    out["pair_keys"] = np.concatenate([np.asarray(jax.random.split(
+        b["key"], len(b["query_rgb"]))) for b in batches])
+    return out
 
 
 def _compute_dtypes(config) -> dict:
@@ -185,13 +238,18 @@ def run(dataset: str = "synthetic", *, root: str | None = None, out: str = "outp
         hw: tuple[int, int] = (480, 640), angles: Sequence[float] | None = None,
         gap_frame: str = "world", min_visib_fract: float = 0.0,
         loader_kwargs: Mapping | None = None, progress: bool = True,
-        verbose: bool = True, infer_fn: Callable | None = None, depth_noise=None) -> dict:
+        verbose: bool = True, infer_fn: Callable | None = None, depth_noise=None,
+        devices=None) -> dict:
     """Evaluate one depth/matcher setting on a dataset and write every output (see
     :mod:`singref6d_jax.evaluate`). ``config=None`` means oracle depth + SIFT. The pair
     arguments are :func:`~singref6d_jax.evaluate.pairs.open_pairs`'s; ``batch_size``,
     ``seed``, ``infer_fn`` (replaces :func:`~singref6d_jax.pipeline.infer`) and
     ``depth_noise`` (the depth-error model applied to the depth ``infer`` sees) are
-    :func:`evaluate_pairs`'s. ``preset``: ``None``, a preset name or a sequence of them:
+    :func:`evaluate_pairs`'s. ``devices``: ``None`` (JAX's default device), a number or
+    ``"all"``: each device of a ``"data"`` mesh of that many devices (of every process after
+    ``jax.distributed.initialize``) runs one of the one-device run's batches per call
+    (:func:`evaluate_pairs`); in a multi-process
+    run every process evaluates and process 0 alone writes the files. ``preset``: ``None``, a preset name or a sequence of them:
     the pair preset ``"viewpoint-gap"`` and/or ``"depth-noise"``, which runs the evaluation
     once per condition of
     :data:`~singref6d_jax.data.depth_noise.DEPTH_NOISE_CONDITIONS` (exact, mild, typical,
@@ -215,13 +273,19 @@ def run(dataset: str = "synthetic", *, root: str | None = None, out: str = "outp
               preset=preset, pair_list=pair_list, batch_size=batch_size, hw=hw, angles=angles,
               gap_frame=gap_frame, min_visib_fract=min_visib_fract,
               loader_kwargs=loader_kwargs, progress=progress, verbose=verbose,
-              infer_fn=infer_fn)
+              infer_fn=infer_fn, devices=devices)
     if "depth-noise" in presets:
         if depth_noise is not None:
             raise ValueError(f"depth_noise: got {depth_noise!r} with preset 'depth-noise', "
                              "expected None (the preset sweeps the conditions itself)")
         return _sweep(dataset, out, kw)
     noise = parse_depth_noise(depth_noise)
+    mesh = None
+    if devices is not None:
+        from singref6d_jax.sharding import make_mesh, parse_devices
+
+        mesh = make_mesh(parse_devices(devices))
+    writer = mesh is None or _process_index() == 0
     if config is None:
         config = PipelineConfig(depth="oracle", matcher="sift")
     pairs = open_pairs(dataset, root=root, n_pairs=n_pairs, seed=seed, pair_list=pair_list,
@@ -235,14 +299,15 @@ def run(dataset: str = "synthetic", *, root: str | None = None, out: str = "outp
         raise ValueError(f"BOP results file name for {dataset} {root!r}: {e} (a BOP "
                          "dataset's folder name is its bop_toolkit name; give another one "
                          "with loader_kwargs dataset_name= / --dataset-name)") from None
-    os.makedirs(out, exist_ok=True)
     files = {"pairs": os.path.join(out, "pairs.json")}
-    pairs.save(files["pairs"])
+    if writer:
+        os.makedirs(out, exist_ok=True)
+        pairs.save(files["pairs"])
     t0 = time.perf_counter()
     records, counts = evaluate_pairs(pairs, config, params, batch_size=batch_size, seed=seed,
                                      progress=progress, infer_fn=infer_fn,
                                      desc=f"{dataset} {config.matcher}/{config.depth}",
-                                     depth_noise=None if noise.exact else noise)
+                                     depth_noise=None if noise.exact else noise, mesh=mesh)
     wall = time.perf_counter() - t0
     counts["not_evaluated"] = len(pairs) - counts["attempted"]
     overall = summarize_records(records)
@@ -250,11 +315,16 @@ def run(dataset: str = "synthetic", *, root: str | None = None, out: str = "outp
     by_obj = summarize_records_by(records, [r["obj_id"] for r in records]) if records else {}
     names = object_names(pairs, by_obj)
     files["bop_csv"] = os.path.join(out, csv_name)
-    n_csv = write_bop_csv(files["bop_csv"], records)
-    files["per_pair_csv"], files["per_pair_jsonl"] = write_per_pair(out, records)
-    files["recall_plot"] = plot_recall_curves(
-        records, os.path.join(out, "recall_curves.png"),
-        f"{dataset}: {config.matcher} / {config.depth} depth ({len(records)} pairs)")
+    files["per_pair_csv"] = os.path.join(out, "per_pair.csv")
+    files["per_pair_jsonl"] = os.path.join(out, "per_pair.jsonl")
+    files["recall_plot"] = os.path.join(out, "recall_curves.png")
+    n_csv = sum(bool(r["valid"]) for r in records)
+    if writer:
+        n_csv = write_bop_csv(files["bop_csv"], records)
+        write_per_pair(out, records)
+        plot_recall_curves(
+            records, files["recall_plot"],
+            f"{dataset}: {config.matcher} / {config.depth} depth ({len(records)} pairs)")
     times = [r["time_s"] for r in records]
     im_times = list(image_times(records).values())
     doc = {
@@ -276,6 +346,7 @@ def run(dataset: str = "synthetic", *, root: str | None = None, out: str = "outp
         "time_s_per_pair_median": float(np.median(times)) if times else None,
         "time_s_per_image_median": float(np.median(im_times)) if im_times else None,
         "wall_s": wall,
+        "runtime": _runtime(mesh),
     }
     if dataset == "synthetic":
         doc["image_hw"] = list(pairs.hw)
@@ -283,25 +354,36 @@ def run(dataset: str = "synthetic", *, root: str | None = None, out: str = "outp
     if preset == "viewpoint-gap":
         gdoc, gmd = viewpoint_gap_table(records)
         files["viewpoint_gap_md"] = os.path.join(out, "viewpoint_gap.md")
+        files["viewpoint_gap_json"] = os.path.join(out, "viewpoint_gap.json")
+        files["viewpoint_gap_plot"] = os.path.join(out, "viewpoint_gap.png")
         title = (f"Viewpoint gap ({config.matcher} / {config.depth} depth, "
                  f"{pairs.meta.get('pairs_per_angle', '?')} pairs per cell)")
-        with open(files["viewpoint_gap_md"], "w") as f:
-            f.write(f"# {title}\n\nRecalls in percent.\n\n{gmd}\n")
-        files["viewpoint_gap_json"] = write_json(os.path.join(out, "viewpoint_gap.json"), gdoc)
-        files["viewpoint_gap_plot"] = plot_viewpoint_gap(
-            gdoc, os.path.join(out, "viewpoint_gap.png"), title)
+        if writer:
+            write_text(files["viewpoint_gap_md"], f"# {title}\n\nRecalls in percent.\n\n{gmd}\n")
+            write_json(files["viewpoint_gap_json"], gdoc)
+            plot_viewpoint_gap(gdoc, files["viewpoint_gap_plot"], title)
         doc["viewpoint_gap"] = gdoc
     md = summary_markdown(doc, gmd, _gap_frame(pairs))
     files["summary_json"] = os.path.join(out, "summary.json")
     files["summary_md"] = os.path.join(out, "summary.md")
     doc["files"] = files
-    with open(files["summary_md"], "w") as f:
-        f.write(md)
-    write_json(files["summary_json"], doc)
-    if verbose:
+    if writer:
+        write_text(files["summary_md"], md)
+        write_json(files["summary_json"], doc)
+    if verbose and writer:
         print(md)
         print(f"wrote {out}")
     return doc
+
+
+def _runtime(mesh) -> dict:
+    """How the evaluation ran (not part of its results): devices and processes."""
+    if mesh is None:
+        return {"devices": 1, "processes": 1, "platform": None}
+    import jax
+
+    return {"devices": int(mesh.devices.size), "processes": int(jax.process_count()),
+            "platform": mesh.devices.flat[0].platform}
 
 
 def _sweep(dataset: str, out: str, kw: dict) -> dict:
@@ -314,14 +396,22 @@ def _sweep(dataset: str, out: str, kw: dict) -> dict:
     md = sweep_markdown(docs)
     files = {"sweep_md": os.path.join(out, "sweep.md"),
              "sweep_json": os.path.join(out, "sweep.json")}
-    with open(files["sweep_md"], "w") as f:
-        f.write(md)
+    writer = kw.get("devices") is None or _process_index() == 0
+    if writer:
+        write_text(files["sweep_md"], md)
     doc = {"dataset": dataset, "preset": kw["preset"], "sweep": "depth-noise",
            "conditions": {n: {"depth_noise": d["depth_noise"], "counts": d["counts"],
                               "overall": d["overall"], "summary": d["files"]["summary_json"]}
                           for n, d in docs.items()},
            "files": files}
-    write_json(files["sweep_json"], doc)
-    if kw.get("verbose", True):
+    if writer:
+        write_json(files["sweep_json"], doc)
+    if kw.get("verbose", True) and writer:
         print(md)
     return doc
+
+
+def _process_index() -> int:
+    import jax
+
+    return jax.process_index()

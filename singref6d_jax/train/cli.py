@@ -9,6 +9,7 @@ from typing import Sequence
 
 import jax
 
+from singref6d_jax.sharding import initialize_distributed
 from singref6d_jax.train.config import RuntimeConfig, parse_args
 from singref6d_jax.train.loop import run
 
@@ -24,10 +25,8 @@ def setup_process(runtime: RuntimeConfig) -> None:
     if not isinstance(runtime, RuntimeConfig):
         raise ValueError(f"runtime: got {type(runtime).__name__}, expected RuntimeConfig")
     if runtime.distributed:
-        jax.distributed.initialize(
-            coordinator_address=runtime.coordinator_address or None,
-            num_processes=runtime.num_processes or None,
-            process_id=runtime.process_id if runtime.process_id >= 0 else None)
+        initialize_distributed(runtime.coordinator_address, runtime.num_processes,
+                               runtime.process_id)
     if runtime.compile_cache:
         jax.config.update("jax_compilation_cache_dir", os.fspath(runtime.compile_cache))
 

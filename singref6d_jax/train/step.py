@@ -20,7 +20,7 @@ Trace counts: ``trainer.train_step._cache_size()`` is the number of compiled pro
 
 from __future__ import annotations
 
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Mapping
 
 import numpy as np
 
@@ -31,6 +31,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from singref6d_jax.losses import DepthLossConfig, total_depth_loss
 from singref6d_jax.metrics.depth import D_MAX, D_MIN
+from singref6d_jax.sharding import make_mesh, to_host  # noqa: F401  (re-exported)
 from singref6d_jax.train.config import TrainConfig
 from singref6d_jax.train.data import flip_batch
 from singref6d_jax.train.optim import make_optimizer
@@ -54,33 +55,6 @@ def depth_loss_fn(loss_cfg: DepthLossConfig = DepthLossConfig()) -> Callable:
                                 batch["rgb"], batch["K"], loss_cfg)
 
     return loss_fn
-
-
-def to_host(x) -> np.ndarray:
-    """NumPy copy of ``x``; a global array spanning processes is gathered (replicated: the
-    local copy)."""
-    if isinstance(x, jax.Array) and not x.is_fully_addressable:
-        if x.sharding.is_fully_replicated:
-            return np.asarray(x.addressable_data(0))
-        from jax.experimental import multihost_utils
-
-        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
-    return np.asarray(x)
-
-
-def make_mesh(num_devices: int = 0, devices: Sequence | None = None) -> Mesh:
-    """1-D ``Mesh`` with axis ``"data"`` over ``devices`` (default: all global devices, or
-    the first ``num_devices`` of them)."""
-    devs = list(jax.devices() if devices is None else devices)
-    if num_devices:
-        if num_devices > len(devs):
-            raise ValueError(f"num_devices: got {num_devices}, expected <= {len(devs)} "
-                             "available devices")
-        if jax.process_count() > 1 and num_devices != len(devs):
-            raise ValueError(f"num_devices: got {num_devices}, expected 0 (all) in a "
-                             f"multi-process run ({jax.process_count()} processes)")
-        devs = devs[:num_devices]
-    return Mesh(np.array(devs), ("data",))
 
 
 class Trainer:

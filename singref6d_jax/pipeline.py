@@ -349,14 +349,8 @@ def _validate_sharded(batch: Mapping, cfg: PipelineConfig, mesh, *, ref_only=Fal
     local = {k: _sh.local_data(v) for k, v in arrays.items()}
     if ref_only:
         local["T_ref"] = np.tile(np.eye(4, dtype=np.float32), (len(local["ref_rgb"]), 1, 1))
-    pk = batch.get("pair_keys")
-    if pk is not None:
-        pk = check_pair_keys(_sh.to_host(pk) if not jax.dtypes.issubdtype(
-            pk.dtype, jax.dtypes.prng_key) else pk, B)
+    pk = _batch_pair_keys(batch, B)
     local = validate_batch({**local, "key": batch.get("key")}, cfg, **kw)
-    if pk is not None and local["key"] is not None:
-        raise ValueError("batch['pair_keys']: got it with batch['key'], expected one of the "
-                         "two (pair_keys gives each pair its own key)")
     local["pair_keys"] = pk
     if ref_only:
         del local["T_ref"]
@@ -571,16 +565,27 @@ def _rows_of(tree, mesh, dev):
         if isinstance(a, jax.Array) and a.sharding == sh else a, tree)
 
 
+def _batch_pair_keys(batch: Mapping, B: int):
+    """``batch['pair_keys']`` of a whole (sharded) batch of ``B`` pairs, checked
+    (:func:`singref6d_jax.batch.check_pair_keys`; raw keys on the host), or ``None``; with
+    ``batch['key']`` too it is an error."""
+    pk = batch.get("pair_keys")
+    if pk is None:
+        return None
+    if batch.get("key") is not None:
+        raise ValueError("batch['pair_keys']: got it with batch['key'], expected one of the "
+                         "two (pair_keys gives each pair its own key)")
+    if not jax.dtypes.issubdtype(getattr(pk, "dtype", np.uint32), jax.dtypes.prng_key):
+        pk = _sh.to_host(pk)
+    return check_pair_keys(pk, B)
+
+
 def _local_keys(batch: Mapping, B: int, rows: list):
     """The per-pair keys of this process's rows: ``batch['pair_keys']``'s rows, or the rows
     of ``split(key, B)`` (the keys the one-device program gives the pairs)."""
-    pk = batch.get("pair_keys")
+    pk = _batch_pair_keys(batch, B)
     if pk is None:
-        k = program_key(check_key(batch.get("key")))
-        pk = jax.random.split(k, B)
-    else:
-        pk = check_pair_keys(jax.device_get(pk) if not jax.dtypes.issubdtype(
-            getattr(pk, "dtype", np.uint32), jax.dtypes.prng_key) else pk, B)
+        pk = jax.random.split(program_key(check_key(batch.get("key"))), B)
     if jax.dtypes.issubdtype(pk.dtype, jax.dtypes.prng_key):
         return jax.random.wrap_key_data(np.asarray(jax.random.key_data(pk))[rows],
                                         impl=jax.random.key_impl(pk))

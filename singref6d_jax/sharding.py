@@ -81,11 +81,9 @@ def replicated(mesh: Mesh) -> NamedSharding:
 
 
 def _host(x, name: str) -> np.ndarray:
-    if isinstance(x, jax.Array):
-        if not x.is_fully_addressable:
-            raise ValueError(f"{name}: got a global array that spans processes, expected host "
-                             "data or an array of this process's devices")
-        return np.asarray(x)
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        raise ValueError(f"{name}: got a global array that spans processes, expected host "
+                         "data or an array of this process's devices")
     return np.asarray(x)
 
 

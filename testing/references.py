@@ -573,3 +573,299 @@ def composed_reference(dav2, loftr, batch, *, crop_size: int = 256, crop_margin:
     if timings is not None:
         timings.update(t)
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# PointDSC (Bai et al., CVPR 2021), from the official repository XuyangBai/PointDSC
+# --------------------------------------------------------------------------------------------
+#
+# The official code is not on PyPI, so its model (``models/PointDSC.py``, ``models/common.py``:
+# ``knn``, ``rigid_transform_3d``; ``utils/SE3.transform``) and losses (``libs/loss.py``) are
+# restated here in torch with the official module and state-dict names, so that a
+# ``state_dict()`` of :class:`OfficialPointDSC` is laid out as the released ``model_best.pkl``.
+# The forward follows the official one step by step, including its quirks: NMS seeds sorted
+# by ``score * is_local_max`` (a non-maximum scores 0, above a negative local maximum), the
+# power iteration's early stop when the whole batch's vectors are ``allclose``, labels from
+# the best seed before the post-refinement, and the post-refinement's threshold list
+# (``[0.1] * 20`` when ``inlier_threshold == 0.1``, else ``[1.2] * 20``). Test-time batch 1
+# (the official asserts it); training mode (no ``testing`` key) returns logits and ``M``.
+
+def _pointdsc_classes():
+    import torch
+    from torch import nn
+
+    class NonLocalBlock(nn.Module):
+        def __init__(self, num_channels=128, num_heads=1):
+            super().__init__()
+            c, h = num_channels, num_channels // 2
+            self.fc_message = nn.Sequential(
+                nn.Conv1d(c, h, 1), nn.BatchNorm1d(h), nn.ReLU(inplace=True),
+                nn.Conv1d(h, h, 1), nn.BatchNorm1d(h), nn.ReLU(inplace=True),
+                nn.Conv1d(h, c, 1))
+            self.projection_q = nn.Conv1d(c, c, 1)
+            self.projection_k = nn.Conv1d(c, c, 1)
+            self.projection_v = nn.Conv1d(c, c, 1)
+            self.num_channels, self.head = c, num_heads
+
+        def forward(self, feat, attention):
+            bs, n = feat.shape[0], feat.shape[-1]
+            d = self.num_channels // self.head
+            q = self.projection_q(feat).view(bs, self.head, d, n)
+            k = self.projection_k(feat).view(bs, self.head, d, n)
+            v = self.projection_v(feat).view(bs, self.head, d, n)
+            logits = torch.einsum("bhco,bhci->bhoi", q, k) / d ** 0.5
+            w = torch.softmax(attention[:, None] * logits, dim=-1)
+            msg = torch.einsum("bhoi,bhci->bhco", w, v).reshape(bs, -1, n)
+            return feat + self.fc_message(msg)
+
+    class NonLocalNet(nn.Module):
+        def __init__(self, in_dim=6, num_layers=6, num_channels=128):
+            super().__init__()
+            self.num_layers = num_layers
+            self.blocks = nn.ModuleDict()
+            self.layer0 = nn.Conv1d(in_dim, num_channels, 1, bias=True)
+            for i in range(num_layers):
+                self.blocks[f"PointCN_layer_{i}"] = nn.Sequential(
+                    nn.Conv1d(num_channels, num_channels, 1, bias=True),
+                    nn.BatchNorm1d(num_channels), nn.ReLU(inplace=True))
+                self.blocks[f"NonLocal_layer_{i}"] = NonLocalBlock(num_channels)
+
+        def forward(self, x, compat):
+            f = self.layer0(x)
+            for i in range(self.num_layers):
+                f = self.blocks[f"PointCN_layer_{i}"](f)
+                f = self.blocks[f"NonLocal_layer_{i}"](f, compat)
+            return f
+
+    class OfficialPointDSC(nn.Module):
+        def __init__(self, in_dim=6, num_layers=6, num_channels=128, num_iterations=10,
+                     ratio=0.1, inlier_threshold=0.10, sigma_d=0.10, k=40, nms_radius=0.10):
+            super().__init__()
+            self.num_iterations, self.ratio = num_iterations, ratio
+            self.num_channels, self.inlier_threshold = num_channels, inlier_threshold
+            self.sigma = nn.Parameter(torch.tensor([1.0]), requires_grad=True)
+            self.sigma_spat = nn.Parameter(torch.tensor([float(sigma_d)]), requires_grad=False)
+            self.k, self.nms_radius = k, nms_radius
+            self.encoder = NonLocalNet(in_dim, num_layers, num_channels)
+            self.classification = nn.Sequential(
+                nn.Conv1d(num_channels, 32, 1, bias=True), nn.ReLU(inplace=True),
+                nn.Conv1d(32, 32, 1, bias=True), nn.ReLU(inplace=True),
+                nn.Conv1d(32, 1, 1, bias=True))
+            for m in self.modules():
+                if isinstance(m, nn.Conv1d):
+                    nn.init.xavier_normal_(m.weight, gain=1)
+                elif isinstance(m, nn.BatchNorm1d):
+                    nn.init.constant_(m.weight, 1)
+                    nn.init.constant_(m.bias, 0)
+
+        def forward(self, data):
+            pos, src, tgt = data["corr_pos"], data["src_keypts"], data["tgt_keypts"]
+            n = pos.shape[1]
+            testing = "testing" in data
+            with torch.no_grad():
+                src_dist = torch.norm(src[:, :, None] - src[:, None], dim=-1)
+                c = src_dist - torch.norm(tgt[:, :, None] - tgt[:, None], dim=-1)
+                compat = torch.clamp(1.0 - c ** 2 / self.sigma_spat ** 2, min=0)
+            feat = self.encoder(pos.permute(0, 2, 1), compat).permute(0, 2, 1)
+            nfeat = nn.functional.normalize(feat, p=2, dim=-1)
+            M = None
+            if not testing:
+                M = nfeat @ nfeat.permute(0, 2, 1)
+                M = torch.clamp(1 - (1 - M) / self.sigma ** 2, min=0, max=1)
+                idx = torch.arange(n)
+                M[:, idx, idx] = 0
+            conf = self.classification(feat.permute(0, 2, 1)).squeeze(1)
+            if testing:
+                seeds = self.pick_seeds(src_dist, conf, self.nms_radius, int(n * self.ratio))
+            else:
+                seeds = torch.argsort(conf, dim=1, descending=True)[:, :int(n * self.ratio)]
+            trans, fitness, final, labels = self.cal_seed_trans(seeds, nfeat, src, tgt)
+            if testing:
+                final = self.post_refinement(final, src, tgt)
+            else:
+                labels = conf
+            return {"final_trans": final, "final_labels": labels, "M": M, "seeds": seeds,
+                    "logits": conf, "seed_trans": trans, "seed_fitness": fitness}
+
+        def pick_seeds(self, dists, scores, R, max_num):
+            assert scores.shape[0] == 1
+            rel = (scores.T >= scores).bool() | (dists[0] >= R).bool()
+            is_max = rel.min(-1)[0].float()
+            return torch.argsort(scores * is_max, dim=1, descending=True)[:, :max_num].detach()
+
+        def cal_seed_trans(self, seeds, feats, src, tgt):
+            bs, n, c = feats.shape
+            k = min(self.k, n - 1)
+            knn_idx = pointdsc_knn(feats, k, ignore_self=True, normalized=True)
+            knn_idx = knn_idx.gather(1, seeds[:, :, None].expand(-1, -1, k))
+            flat = knn_idx.reshape(bs, -1)
+            kf = feats.gather(1, flat[:, :, None].expand(-1, -1, c)).view(bs, -1, k, c)
+            fM = torch.clamp(1 - (1 - kf @ kf.permute(0, 1, 3, 2)) / self.sigma ** 2, min=0)
+            fM = fM.view(-1, k, k)
+            sk = src.gather(1, flat[:, :, None].expand(-1, -1, 3)).view(bs, -1, k, 3)
+            tk = tgt.gather(1, flat[:, :, None].expand(-1, -1, 3)).view(bs, -1, k, 3)
+            d = (((sk[:, :, :, None] - sk[:, :, None]) ** 2).sum(-1) ** 0.5
+                 - ((tk[:, :, :, None] - tk[:, :, None]) ** 2).sum(-1) ** 0.5)
+            sM = torch.clamp(1 - d ** 2 / self.sigma_spat ** 2, min=0).view(-1, k, k)
+            tM = fM * sM
+            idx = torch.arange(k)
+            tM[:, idx, idx] = 0
+            w = self.cal_leading_eigenvector(tM).view(bs, -1, k)
+            w = (w / (torch.sum(w, dim=-1, keepdim=True) + 1e-6)).view(-1, k)
+            trans = pointdsc_rigid_transform_3d(sk.view(-1, k, 3), tk.view(-1, k, 3), w)
+            trans = trans.view(bs, -1, 4, 4)
+            pred = torch.einsum("bsnm,bmk->bsnk", trans[:, :, :3, :3], src.permute(0, 2, 1))
+            pred = (pred + trans[:, :, :3, 3:4]).permute(0, 1, 3, 2)
+            dist = torch.norm(pred - tgt[:, None], dim=-1)
+            fitness = torch.mean((dist < self.inlier_threshold).float(), dim=-1)
+            best = fitness.argmax(dim=1)
+            final = trans.gather(1, best[:, None, None, None].expand(-1, -1, 4, 4)).squeeze(1)
+            labels = dist.gather(1, best[:, None, None].expand(-1, -1, dist.shape[2])).squeeze(1)
+            return trans, fitness, final, (labels < self.inlier_threshold).float()
+
+        def cal_leading_eigenvector(self, M):
+            v = torch.ones_like(M[:, :, 0:1])
+            last = v
+            for _ in range(self.num_iterations):
+                v = torch.bmm(M, v)
+                v = v / (torch.norm(v, dim=1, keepdim=True) + 1e-6)
+                if torch.allclose(v, last):
+                    break
+                last = v
+            return v.squeeze(-1)
+
+        def post_refinement(self, T, src, tgt):
+            assert T.shape[0] == 1
+            thrs = [0.10] * 20 if self.inlier_threshold == 0.10 else [1.2] * 20
+            prev = 0
+            for thr in thrs:
+                dist = torch.norm(pointdsc_transform(src, T) - tgt, dim=-1)
+                inl = (dist < thr)[0]
+                num = torch.sum(inl)
+                if abs(int(num - prev)) < 1:
+                    break
+                prev = num
+                T = pointdsc_rigid_transform_3d(src[:, inl], tgt[:, inl],
+                                                1 / (1 + (dist / thr) ** 2)[:, inl])
+            return T
+
+    return OfficialPointDSC
+
+
+def pointdsc_knn(x, k, ignore_self=False, normalized=True):
+    """``models/common.knn``: indices of the ``k`` feature-space neighbours (``[bs, n, k]``)."""
+    import torch
+
+    inner = 2 * torch.matmul(x, x.transpose(2, 1))
+    if normalized:
+        dist = 2 - inner
+    else:
+        xx = torch.sum(x ** 2, dim=-1, keepdim=True)
+        dist = xx - inner + xx.transpose(2, 1)
+    if not ignore_self:
+        return dist.topk(k=k, dim=-1, largest=False)[1]
+    return dist.topk(k=k + 1, dim=-1, largest=False)[1][:, :, 1:]
+
+
+def pointdsc_transform(pts, trans):
+    """``utils/SE3.transform`` for batched ``[bs, n, 3]`` points and ``[bs, 4, 4]`` poses."""
+    return (trans[:, :3, :3] @ pts.permute(0, 2, 1) + trans[:, :3, 3:4]).permute(0, 2, 1)
+
+
+def pointdsc_rigid_transform_3d(A, B, weights=None, weight_threshold=0):
+    """``models/common.rigid_transform_3d``: weighted Kabsch, ``[bs, 4, 4]``."""
+    import torch
+
+    bs = A.shape[0]
+    if weights is None:
+        weights = torch.ones_like(A[:, :, 0])
+    weights = weights.clone()
+    weights[weights < weight_threshold] = 0
+    wsum = torch.sum(weights, dim=1, keepdim=True)[:, :, None] + 1e-6
+    ca = torch.sum(A * weights[:, :, None], dim=1, keepdim=True) / wsum
+    cb = torch.sum(B * weights[:, :, None], dim=1, keepdim=True) / wsum
+    H = (A - ca).permute(0, 2, 1) @ torch.diag_embed(weights) @ (B - cb)
+    U, S, V = torch.svd(H)
+    eye = torch.eye(3, dtype=A.dtype)[None].repeat(bs, 1, 1)
+    eye[:, -1, -1] = torch.det(V @ U.permute(0, 2, 1))
+    R = V @ eye @ U.permute(0, 2, 1)
+    t = cb.permute(0, 2, 1) - R @ ca.permute(0, 2, 1)
+    T = torch.eye(4, dtype=A.dtype)[None].repeat(bs, 1, 1)
+    T[:, :3, :3] = R
+    T[:, :3, 3:4] = t
+    return T
+
+
+def official_pointdsc(seed: int = 0, *, bn_stats: tuple = (0.1, 0.1, 0.5, 2.0), **kwargs):
+    """:class:`OfficialPointDSC` (the official constructor arguments in ``kwargs``) with its
+    own seeded Xavier init, then random BatchNorm affine (weight U(0.5, 1.5), bias N(0, b))
+    and running statistics (mean N(0, m), var U(lo, hi)), ``bn_stats = (b, m, lo, hi)``, and
+    ``sigma`` U(0.8, 1.2). Training mode (``.train()``) is the caller's choice; returned in
+    eval mode."""
+    import torch
+
+    cls = _pointdsc_classes()
+    torch.manual_seed(seed)
+    m = cls(**kwargs)
+    b, mstd, lo, hi = bn_stats
+    g = torch.Generator().manual_seed(seed + 1)
+    with torch.no_grad():
+        for mod in m.modules():
+            if isinstance(mod, torch.nn.BatchNorm1d):
+                mod.weight.uniform_(0.5, 1.5, generator=g)
+                mod.bias.normal_(0.0, b, generator=g)
+                mod.running_mean.normal_(0.0, mstd, generator=g)
+                mod.running_var.uniform_(lo, hi, generator=g)
+        m.sigma.uniform_(0.8, 1.2, generator=g)
+    return m.eval()
+
+
+def pointdsc_corr_pos(src, tgt):
+    """The official test input for ``in_dim = 6``: source and target keypoints concatenated
+    and centred (``datasets/ThreeDMatch.py``); ``[bs, n, 6]``."""
+    import torch
+
+    pos = torch.cat([src, tgt], dim=-1)
+    return pos - pos.mean(1, keepdim=True)
+
+
+def pointdsc_classification_loss(pred, gt, balanced=True):
+    """``libs/loss.ClassificationLoss``'s loss value (BCE with logits; balanced: positive
+    weight ``#neg / #pos`` over the whole batch)."""
+    import torch
+
+    num_pos = torch.relu(torch.sum(gt) - 1) + 1
+    num_neg = torch.relu(torch.sum(1 - gt) - 1) + 1
+    if not balanced:
+        return torch.nn.BCEWithLogitsLoss(reduction="mean")(pred, gt.float())
+    return torch.nn.BCEWithLogitsLoss(pos_weight=num_neg * 1.0 / num_pos,
+                                      reduction="mean")(pred, gt.float())
+
+
+def pointdsc_spectral_matching_loss(M, gt_labels, balanced=True):
+    """``libs/loss.SpectralMatchingLoss``: ``M`` against the inlier-pair indicator."""
+    import torch
+
+    gt_M = ((gt_labels[:, None, :] + gt_labels[:, :, None]) == 2).float()
+    for i in range(gt_M.shape[0]):
+        gt_M[i].fill_diagonal_(0)
+    if balanced:
+        p = ((M - 1) ** 2 * gt_M).sum(-1).sum(-1) / (torch.relu(gt_M.sum(-1).sum(-1) - 1.0) + 1.0)
+        n = ((M - 0) ** 2 * (1 - gt_M)).sum(-1).sum(-1) / (
+            torch.relu((1 - gt_M).sum(-1).sum(-1) - 1.0) + 1.0)
+        return torch.mean(p * 0.5 + n * 0.5)
+    return torch.nn.MSELoss(reduction="mean")(M, gt_M)
+
+
+def pointdsc_transformation_loss(trans, src, tgt, probs):
+    """``libs/loss.TransformationLoss``'s loss value: the mean squared residual of the
+    predicted transform on all correspondences, per pair with at least one predicted inlier
+    (``probs > 0``), averaged over the batch."""
+    import torch
+
+    loss = torch.tensor(0.0, dtype=trans.dtype)
+    for i in range(trans.shape[0]):
+        if int((probs[i] > 0).sum()) >= 1:
+            warp = pointdsc_transform(src[i:i + 1], trans[i:i + 1])[0]
+            loss = loss + ((warp - tgt[i]) ** 2).sum(-1).mean()
+    return loss / trans.shape[0]

@@ -63,7 +63,8 @@ def pose_from_matches(key, m: Matches, depth_q, depth_r, K_q, K_r, T_ref,
                       cfg: RansacConfig = RansacConfig(), *, mask_q=None, mask_r=None,
                       gray_q=None, gray_r=None, verify: Optional[VerifyConfig] = None,
                       verify_thresholds: Optional[dict] = None,
-                      depth_error: float = 0.0) -> QueryPose:
+                      depth_error: float = 0.0, register=None,
+                      register_hypotheses: int = 4) -> QueryPose:
     """Solve the query pose of one pair (``vmap`` for batches).
 
     Args:
@@ -85,6 +86,13 @@ def pose_from_matches(key, m: Matches, depth_q, depth_r, K_q, K_r, T_ref,
         three inlier thresholds of it; a refinement that turns it by more than 10 degrees is
         dropped. The reference pose anchors the scale: the query's depth is rescaled to the
         reference's, so ``T_query`` is in the reference's metric.
+      register: a learned registration in place of RANSAC (PointDSC: ``register(src [N, 3],
+        dst [N, 3], valid [N]) -> dict`` with ``T``, ``T_raw``, ``inliers``,
+        ``num_inliers``, ``valid``, ``status``, ``confidence``, ``seed_trans [S, 4, 4]``,
+        ``fitness [S]`` as :func:`singref6d_jax.models.pointdsc.apply` returns per pair).
+        Without ``verify`` its pose is the answer; with ``verify`` its refined pose and its
+        ``register_hypotheses - 1`` fittest seeds' poses join RANSAC's candidates in the
+        dense check (:func:`~singref6d_jax.pose.ransac` ``extra_hypotheses``).
     Returns:
       :class:`QueryPose`; where the solve is invalid ``T_q2r`` is identity, ``scale`` 1 and
       ``T_query = T_ref`` (a finite placeholder; check ``solve.valid`` / ``solve.status``).
@@ -107,7 +115,22 @@ def pose_from_matches(key, m: Matches, depth_q, depth_r, K_q, K_r, T_ref,
         z = jnp.where(jnp.any(ok), jnp.nanmedian(z), 0.0)
         threshold = depth_aware_threshold(cfg.inlier_threshold, depth_error,
                                           cfg.depth_error_gain, z)
-    res = ransac(key, p_q, p_r, ok, weight, cfg, verify=verifier, inlier_threshold=threshold)
+    if register is None:
+        res = ransac(key, p_q, p_r, ok, weight, cfg, verify=verifier, inlier_threshold=threshold)
+    else:
+        d = register(p_q, p_r, ok)
+        if verifier is None:
+            res = PoseResult(d["T"], d["inliers"], d["num_inliers"], d["valid"], d["status"],
+                             d["confidence"])
+        else:
+            fit, top = jax.lax.top_k(d["fitness"], max(0, min(register_hypotheses - 1,
+                                                              d["fitness"].shape[0])))
+            Tx = jnp.concatenate([d["T_raw"][None], d["seed_trans"][top]], 0)
+            enough = d["status"] != st.TOO_FEW_MATCHES
+            okx = jnp.concatenate([enough[None], enough & (fit >= 0)])
+            okx = okx & jnp.all(jnp.isfinite(Tx), (-2, -1))
+            res = ransac(key, p_q, p_r, ok, weight, cfg, verify=verifier,
+                         inlier_threshold=threshold, extra_hypotheses=(Tx, okx))
     n_m = jnp.sum(m.valid)
     no_depth = (res.status == st.TOO_FEW_MATCHES) & (n_m >= 3)
     res = res._replace(status=jnp.where(no_depth, st.NO_DEPTH_AT_MATCHES, res.status))

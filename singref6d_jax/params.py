@@ -49,6 +49,7 @@ _CONVERT_HINT = {
     "depth": "python scripts/convert_weights.py depth --src {src} --out {out} [--encoder E] "
              "[--metric --max-depth M] [--num-heads N --layers a,b,c,d]",
     "loftr": "singref6d weights convert {src} --kind loftr --out {out}",
+    "pointdsc": "singref6d weights convert {src} --kind pointdsc --out {out}",
 }
 
 
@@ -109,9 +110,10 @@ def load_scaler(path, depth_cfg):
 
 
 def load_params(depth_weights=None, scaler_ckpt=None, loftr_weights=None, *,
-                depth_prior: bool = False, max_depth: Optional[float] = None, seed: int = 0,
-                **pipeline_overrides):
-    """Build ``params = {"depth", "scaler", "matcher"}`` and the matching ``PipelineConfig``.
+                pointdsc_weights=None, depth_prior: bool = False,
+                max_depth: Optional[float] = None, seed: int = 0, **pipeline_overrides):
+    """Build ``params = {"depth", "scaler", "matcher", "pointdsc"}`` and the matching
+    ``PipelineConfig``.
 
     Args:
       depth_weights: Depth-Anything-V2 weights: a converted ``.npz``, an official file
@@ -122,6 +124,9 @@ def load_params(depth_weights=None, scaler_ckpt=None, loftr_weights=None, *,
         depth weights: fresh zero-initialised scalers, i.e. exactly the vanilla DAv2 output
         (a warning says so).
       loftr_weights: LoFTR weights, in the same forms (``loftr-outdoor``). ``None``: SIFT.
+      pointdsc_weights: PointDSC weights (``pointdsc-3dmatch``, an official
+        ``model_best.pkl``, a converted or trained ``.npz``): sets
+        ``registration="pointdsc"``. ``None``: RANSAC.
       depth_prior: refine the learned depth with the batch's raw depth when present.
       max_depth: metric range used when ``depth_weights`` is a relative (disparity)
         checkpoint (the paper's depth scale, 19.0, by default).
@@ -168,4 +173,10 @@ def load_params(depth_weights=None, scaler_ckpt=None, loftr_weights=None, *,
         kw.update(matcher="loftr", loftr=lcfg)
     else:
         kw.setdefault("matcher", "sift")
+    if pointdsc_weights is not None:
+        from singref6d_jax.models import pointdsc
+
+        params["pointdsc"], pcfg = pointdsc.load(_resolve_converting(pointdsc_weights,
+                                                                     "pointdsc"))
+        kw.update(registration="pointdsc", pointdsc=pcfg)
     return params, PipelineConfig(**kw)

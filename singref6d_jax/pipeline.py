@@ -63,6 +63,7 @@ __all__ = ["PipelineConfig", "infer", "encode_reference", "validate_batch"]
 
 DEPTH_SOURCES = ("learned", "oracle")
 MATCHERS = ("loftr", "sift")
+REGISTRATIONS = ("ransac", "pointdsc")
 # the relative depth error the pose stage models for the learned depth by default (the
 # paper's fine-tuned depth: Abs.Rel. 3.9 % on Toyota-Light, 8.2 % on REAL275)
 LEARNED_DEPTH_ERROR = 0.03
@@ -98,6 +99,14 @@ class PipelineConfig:
       pixels carries no pose (its crop is an upsampled blob whose matches and depth say
       nothing about the rotation). 64 pixels is an 8x8 patch; the synthetic objects cover
       2,000-20,000 pixels at 640x480.
+    registration: ``"ransac"`` (our weighted-Procrustes RANSAC, the default) or
+      ``"pointdsc"`` (the paper's learned registration, :mod:`singref6d_jax.models.pointdsc`;
+      needs ``params["pointdsc"]`` and ``pointdsc``): with ``verify=None`` PointDSC's pose
+      is the answer (status and confidence as RANSAC's: the acceptance rules of
+      ``pointdsc``, the inlier fraction); with ``verify`` its refined pose and best seeds
+      join RANSAC's hypotheses in the dense check.
+    pointdsc: ``PointDSCConfig`` of the PointDSC weights (read from their sidecar by
+      :func:`singref6d_jax.load_params`).
     precision: ``None`` (keep the compute dtypes of ``depth_model`` and ``loftr`` as given;
       their default is float32) or a :mod:`~singref6d_jax.precision` policy ``"float32"`` /
       ``"bfloat16"`` / ``"auto"`` (bf16 where the backend has native bf16, see
@@ -118,6 +127,8 @@ class PipelineConfig:
     min_mask_pixels: int = 64
     depth_error: Optional[float] = None
     precision: Optional[str] = None
+    registration: str = "ransac"
+    pointdsc: Any = None
 
     def __post_init__(self):
         if self.precision is not None:
@@ -143,6 +154,13 @@ class PipelineConfig:
                              ">= 1 (pixels of the full-frame mask)")
         if self.crop_size < 16 or self.crop_size % 8:
             raise ValueError(f"crop_size: got {self.crop_size}, expected a multiple of 8 >= 16")
+        if self.registration not in REGISTRATIONS:
+            raise ValueError(f"registration: got {self.registration!r}, expected one of "
+                             f"{REGISTRATIONS}")
+        if self.registration == "pointdsc" and self.pointdsc is None:
+            raise ValueError("pointdsc: got None, expected a PointDSCConfig for "
+                             "registration='pointdsc' (singref6d_jax.load_params("
+                             "pointdsc_weights=...) reads it from the weights)")
         if self.depth == "learned" and self.depth_model is None:
             raise ValueError("depth_model: got None, expected a SingRefDepthConfig for "
                              "depth='learned' (or use depth='oracle')")
@@ -215,9 +233,18 @@ def _gray(rgb):
 def _solve(keys, m: Matches, q, r, T_ref, values, cfg: PipelineConfig):
     """The pose stage of a batch (traceable): ``keys`` one PRNG key per pair."""
     thresholds = values["verify"]
+    register = None
+    if cfg.registration == "pointdsc":
+        from singref6d_jax.models import pointdsc
+
+        def one_pair(s, d, ok):
+            out = pointdsc.apply(values["pointdsc"], cfg.pointdsc, s[None], d[None], ok[None])
+            return jax.tree_util.tree_map(lambda a: a[0], out)
+        register = one_pair
     qp = jax.vmap(lambda k, mm, dq, dr, Kq, Kr, T, mq, mr, gq, gr: pose_from_matches(
         k, mm, dq, dr, Kq, Kr, T, cfg.ransac, mask_q=mq, mask_r=mr, gray_q=gq, gray_r=gr,
-        verify=cfg.verify, verify_thresholds=thresholds, depth_error=cfg.depth_error))(
+        verify=cfg.verify, verify_thresholds=thresholds, depth_error=cfg.depth_error,
+        register=register))(
         keys, m, q["depth"], r["depth"], q["K"], r["K"], T_ref, q["mask"], r["mask"],
         _gray(q["rgb"]), _gray(r["rgb"]))
     # the first failing stage, in pipeline order
@@ -267,7 +294,8 @@ def _encoding(cfg: PipelineConfig) -> PipelineConfig:
     fixed values: pipelines that differ only in their pose stage or SIFT settings share one
     compiled encoding program."""
     return cfg.replace(ransac=_ENCODING_RANSAC, verify=None, sift=_ENCODING_SIFT,
-                       depth_error=0.0, min_mask_pixels=64)
+                       depth_error=0.0, min_mask_pixels=64, registration="ransac",
+                       pointdsc=None)
 
 
 def _per_device(fn, sharding, n_batched: int, n_replicated: int):
@@ -307,8 +335,20 @@ def _pose_program(cfg: PipelineConfig):
     v, thresholds = (None, None) if cfg.verify is None else split_thresholds(cfg.verify)
     values = {"verify": thresholds, "min_mask_pixels": np.int32(cfg.min_mask_pixels)}
     program = PipelineConfig(depth="oracle", matcher="sift", crop_size=cfg.crop_size,
-                             ransac=cfg.ransac, verify=v, depth_error=cfg.depth_error)
+                             ransac=cfg.ransac, verify=v, depth_error=cfg.depth_error,
+                             registration=cfg.registration, pointdsc=cfg.pointdsc)
     return program, values
+
+
+def _pose_values(values: dict, params: Optional[Mapping], cfg: PipelineConfig) -> dict:
+    """The pose stage's values with the PointDSC weights when ``cfg`` registers with them."""
+    if cfg.registration != "pointdsc":
+        return values
+    if not params or "pointdsc" not in params:
+        raise ValueError("params: no 'pointdsc' entry, expected the PointDSC variables for "
+                         "registration='pointdsc' (singref6d_jax.load_params("
+                         "pointdsc_weights=...))")
+    return {**values, "pointdsc": params["pointdsc"]}
 
 
 @partial(jax.jit, static_argnames=("cfg", "sharding"))
@@ -422,7 +462,7 @@ def infer(params: Optional[Mapping], batch: Mapping, config: PipelineConfig = No
     """Estimate query poses for a batch of (query, reference) pairs.
 
     Args:
-      params: ``{"depth": ..., "scaler": ..., "matcher": ...}`` (see
+      params: ``{"depth": ..., "scaler": ..., "matcher": ..., "pointdsc": ...}`` (see
         :func:`singref6d_jax.load_params`); parts not used by ``config`` may be absent.
       batch: ``query_rgb``, ``ref_rgb`` ``[B, H, W, 3]`` uint8; ``query_mask``, ``ref_mask``
         ``[B, H, W]`` bool; ``K_query``, ``K_ref`` ``[B, 3, 3]``; ``T_ref`` ``[B, 4, 4]``
@@ -495,6 +535,7 @@ def infer(params: Optional[Mapping], batch: Mapping, config: PipelineConfig = No
     key = b["pair_keys"] if pair_keys else program_key(b["key"])
     B = int(b["query_rgb"].shape[0])
     program, thresholds = _pose_program(config)
+    thresholds = _pose_values(thresholds, params, config)
     sharding = None
     if mesh is not None:
         # data parallel: parameters, key and thresholds on every device, each stage's

@@ -361,7 +361,7 @@ def _irls(T, src, dst, valid, weight, cfg: RansacConfig, th):
 
 
 def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig,
-                   verify: Optional[Verifier] = None, threshold=None) -> PoseResult:
+                   verify: Optional[Verifier] = None, threshold=None, extra=None) -> PoseResult:
     valid = valid & jnp.all(jnp.isfinite(src), -1) & jnp.all(jnp.isfinite(dst), -1)
     src = jnp.where(valid[:, None], src, 0.0)
     dst = jnp.where(valid[:, None], dst, 0.0)
@@ -402,6 +402,9 @@ def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig,
             G = verify.hypotheses.shape[0]
             Tk = jnp.concatenate([Tk, verify.hypotheses.astype(jnp.float32)], 0)
             cand_ok = jnp.concatenate([cand_ok, jnp.ones((G,), bool)])
+        if extra is not None:                     # another solver's poses (e.g. PointDSC)
+            Tk = jnp.concatenate([Tk, extra[0].astype(jnp.float32)], 0)
+            cand_ok = jnp.concatenate([cand_ok, jnp.asarray(extra[1], bool)])
         Tr = verify.refine(Tk)                    # [K', 4, 4], K' a multiple of K
         Tk, cand_ok = Tr, jnp.tile(cand_ok, Tr.shape[0] // Tk.shape[0])
 
@@ -463,7 +466,8 @@ def _ransac_single(key, src, dst, valid, weight, cfg: RansacConfig,
 
 def ransac(key: jax.Array, src: jax.Array, dst: jax.Array, valid: jax.Array | None = None,
            weight: jax.Array | None = None, cfg: RansacConfig = RansacConfig(),
-           verify: Optional[Verifier] = None, inlier_threshold=None) -> PoseResult:
+           verify: Optional[Verifier] = None, inlier_threshold=None,
+           extra_hypotheses=None) -> PoseResult:
     """Robust ``src -> dst`` rigid transform from padded correspondences (jit-able).
 
     Args:
@@ -481,6 +485,10 @@ def ransac(key: jax.Array, src: jax.Array, dst: jax.Array, valid: jax.Array | No
       inlier_threshold: optional (traced) float32 scalar replacing ``cfg.inlier_threshold``
         (metres; unbatched inputs only), e.g. one that grows with the depth's error
         (:func:`depth_aware_threshold`).
+      extra_hypotheses: optional ``(T [E, 4, 4], ok [E] bool)`` from another solver (e.g.
+        PointDSC's refined pose and best seeds), with a verifier only: they join the
+        verifier's candidates after the top ``cfg.top_k`` (as ``verify.hypotheses``;
+        ``ok=False`` entries never win).
     Returns:
       :class:`PoseResult`. Deterministic for a given key. A pose is valid only with enough
       inliers in count (``min_inliers``) and fraction (``min_inlier_fraction``), spanning
@@ -496,8 +504,12 @@ def ransac(key: jax.Array, src: jax.Array, dst: jax.Array, valid: jax.Array | No
         weight = jnp.ones(src.shape[:-1], jnp.float32)
     weight = jnp.asarray(weight, jnp.float32)
     batch = src.shape[:-2]
+    if extra_hypotheses is not None and verify is None:
+        raise ValueError("extra_hypotheses: got poses without a verifier, expected verify= "
+                         "(only the dense check ranks another solver's poses)")
     if not batch:
-        return _ransac_single(key, src, dst, valid, weight, cfg, verify, inlier_threshold)
+        return _ransac_single(key, src, dst, valid, weight, cfg, verify, inlier_threshold,
+                              extra_hypotheses)
     if inlier_threshold is not None:
         raise ValueError("inlier_threshold: got a value with batched src, expected unbatched "
                          "[N, 3] inputs (vmap the caller)")

@@ -33,7 +33,10 @@ __all__ = ["import_official_dav2", "randomize_", "calibrate_", "make_official_me
            "official_dav2", "kornia_loftr_config", "kornia_loftr", "reference_metric_depth",
            "reference_crop", "reference_depth_image", "reference_depth_feature_norm",
            "reference_loftr_features", "reference_loftr_match", "reference_backproject",
-           "composed_reference"]
+           "composed_reference", "official_pointdsc", "calibrated_official_pointdsc", "pointdsc_problem",
+           "pointdsc_knn", "pointdsc_transform", "pointdsc_rigid_transform_3d",
+           "pointdsc_corr_pos", "pointdsc_classification_loss",
+           "pointdsc_spectral_matching_loss", "pointdsc_transformation_loss"]
 
 
 class _Compose:
@@ -817,6 +820,64 @@ def official_pointdsc(seed: int = 0, *, bn_stats: tuple = (0.1, 0.1, 0.5, 2.0), 
                 mod.running_mean.normal_(0.0, mstd, generator=g)
                 mod.running_var.uniform_(lo, hi, generator=g)
         m.sigma.uniform_(0.8, 1.2, generator=g)
+    return m.eval()
+
+
+def pointdsc_problem(seed: int, n: int, outliers: float):
+    """Scene-scale correspondences (metres, as the PointDSC releases see): ``src`` uniform in
+    a 2 m cube, a random motion (rotation vector N(0, 0.6²) per axis, translation N(0, 0.3²)),
+    1 cm noise on the inliers, a fraction ``outliers`` of the targets uniform in the target
+    box. Returns ``(src [n, 3], dst [n, 3], T [4, 4])`` float64."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    r = np.random.default_rng(seed)
+    src = r.uniform(-1.0, 1.0, (n, 3))
+    rot = Rotation.from_rotvec(r.normal(size=3) * 0.6).as_matrix()
+    t = r.normal(0, 0.3, 3)
+    dst = src @ rot.T + t + r.normal(0, 0.01, (n, 3))
+    out = r.permutation(n)[: int(round(outliers * n))]
+    dst[out] = r.uniform(dst.min(0), dst.max(0), (len(out), 3))
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = rot, t
+    return src, dst, T
+
+
+def calibrated_official_pointdsc(seed: int = 0, *, positive: bool = True, **kwargs):
+    """:func:`official_pointdsc` (float64, eval mode) made to behave like a trained network
+    for parity tests and benchmarks: the residual messages' last layer scaled by 0.1 and each
+    PointCN BatchNorm's running statistics set, layer by layer, to those of a calibration
+    pair of correspondences (then perturbed: mean + N(0, 0.05), var x U(0.8, 1.25)). With the
+    raw random weights the 12-layer features collapse onto one direction (feature distances
+    ~1e-5 apart by 1e-7, where a float32 and a float64 k-NN disagree on the last neighbour),
+    which no trained network does. ``positive``: the last classification bias + 6, so the
+    logits are mostly positive and the NMS ranking has no ties (torch leaves their order
+    open)."""
+    import torch
+
+    m = official_pointdsc(seed, **kwargs).double()
+    src, dst, _ = pointdsc_problem(seed + 12345, 256, 0.5)
+    s, d = torch.tensor(src)[None], torch.tensor(dst)[None]
+    g = torch.Generator().manual_seed(seed + 2)
+    enc = m.encoder
+    with torch.no_grad():
+        ds = torch.norm(s[:, :, None] - s[:, None], dim=-1)
+        c = ds - torch.norm(d[:, :, None] - d[:, None], dim=-1)
+        compat = torch.clamp(1.0 - c ** 2 / m.sigma_spat ** 2, min=0)
+        f = enc.layer0(pointdsc_corr_pos(s, d).permute(0, 2, 1))
+        for i in range(enc.num_layers):
+            pc = enc.blocks[f"PointCN_layer_{i}"]
+            nl = enc.blocks[f"NonLocal_layer_{i}"]
+            nl.fc_message[6].weight.mul_(0.1)
+            x = pc[0](f)
+            bn = pc[1]
+            bn.running_mean.copy_(x.mean((0, 2)) + 0.05 * torch.randn(
+                x.shape[1], generator=g, dtype=x.dtype))
+            bn.running_var.copy_(x.var((0, 2)) * torch.empty(
+                x.shape[1], dtype=x.dtype).uniform_(0.8, 1.25, generator=g))
+            f = nl(pc(f), compat)
+        if positive:
+            m.classification[4].bias += 6.0
     return m.eval()
 
 

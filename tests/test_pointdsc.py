@@ -12,7 +12,6 @@ torch = pytest.importorskip("torch")
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-from scipy.spatial.transform import Rotation  # noqa: E402
 
 from singref6d_jax import status as st  # noqa: E402
 from singref6d_jax.checkpoint import (CheckpointFileError, CheckpointMismatchError,  # noqa: E402
@@ -27,38 +26,7 @@ SMALL = dict(num_layers=3, num_channels=32, k=10)
 
 
 def _official(arch, seed=0, positive=True):
-    """The official model, seeded (:func:`testing.references.official_pointdsc`: random
-    BatchNorm affine and statistics), with the residual messages' last layer scaled by 0.1
-    and each PointCN BatchNorm's running statistics set, layer by layer, to those of a
-    calibration pair (then perturbed: mean + N(0, 0.05), var x U(0.8, 1.25)), as a trained
-    network keeps them. With the raw random weights the 12-layer features collapse onto one
-    direction (feature distances ~1e-5 apart by 1e-7, where a float32 and a float64 k-NN
-    disagree on the last neighbour), which no trained network does."""
-    m = R.official_pointdsc(seed, **arch).double()
-    src, dst, _ = _pair(seed + 12345, 256, 0.5)
-    s, d = torch.tensor(src)[None], torch.tensor(dst)[None]
-    g = torch.Generator().manual_seed(seed + 2)
-    enc = m.encoder
-    with torch.no_grad():
-        ds = torch.norm(s[:, :, None] - s[:, None], dim=-1)
-        c = ds - torch.norm(d[:, :, None] - d[:, None], dim=-1)
-        compat = torch.clamp(1.0 - c ** 2 / m.sigma_spat ** 2, min=0)
-        f = enc.layer0(R.pointdsc_corr_pos(s, d).permute(0, 2, 1))
-        for i in range(enc.num_layers):
-            pc = enc.blocks[f"PointCN_layer_{i}"]
-            nl = enc.blocks[f"NonLocal_layer_{i}"]
-            nl.fc_message[6].weight.mul_(0.1)
-            x = pc[0](f)
-            bn = pc[1]
-            bn.running_mean.copy_(x.mean((0, 2)) + 0.05 * torch.randn(
-                x.shape[1], generator=g, dtype=x.dtype))
-            bn.running_var.copy_(x.var((0, 2)) * torch.empty(
-                x.shape[1], dtype=x.dtype).uniform_(0.8, 1.25, generator=g))
-            f = nl(pc(f), compat)
-        if positive:
-            # logits mostly > 0, so the NMS ranking has no ties (torch leaves tie order open)
-            m.classification[4].bias += 6.0
-    return m.eval()
+    return R.calibrated_official_pointdsc(seed, positive=positive, **arch).double()
 
 
 def _ours(m, **over):
@@ -68,19 +36,7 @@ def _ours(m, **over):
     return unflatten_tree(flat), cfg
 
 
-def _pair(seed, n, outliers):
-    """Scene-scale correspondences (metres, as the release): a 2 m cloud, a random motion,
-    1 cm noise on the inliers, the outliers uniform in the target's box."""
-    r = np.random.default_rng(seed)
-    src = r.uniform(-1.0, 1.0, (n, 3))
-    rot = Rotation.from_rotvec(r.normal(size=3) * 0.6).as_matrix()
-    t = r.normal(0, 0.3, 3)
-    dst = src @ rot.T + t + r.normal(0, 0.01, (n, 3))
-    out = r.permutation(n)[: int(round(outliers * n))]
-    dst[out] = r.uniform(dst.min(0), dst.max(0), (len(out), 3))
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = rot, t
-    return src, dst, T
+_pair = R.pointdsc_problem
 
 
 def _official_test(m, src, dst):

@@ -1,11 +1,22 @@
-"""Pose-solver benchmark: our jitted RANSAC vs Open3D's correspondence RANSAC.
+"""Pose-solver benchmarks.
 
-Same 2000 correspondences (50% outliers, 2 mm noise) solved by both in one run; prints
-medians, the ratio and both rotation errors.
+RANSAC (default): our jitted RANSAC vs Open3D's correspondence RANSAC. Same 2000
+correspondences (50% outliers, 2 mm noise) solved by both in one run; prints medians, the
+ratio and both rotation errors.
 
     python benchmarks/bench_pose.py [--repeats 30] [--hypotheses 1024]
 
 Open3D (extra `bench`) needs Debian's libusb-1.0-0.
+
+PointDSC (``--pointdsc``, issue #30): our Flax PointDSC (``models/pointdsc.py``, jitted
+test path: network, NMS seeds, spectral matching, post-refinement) against the official
+model restated in torch (``testing/references.py``; the official code is not installable),
+with the same weights (the release architecture 12 x 128, seeded and calibrated as in the
+parity tests, converted by our converter), per pair (batch 1) at each ``--sizes`` N, the
+official in float32 and under bf16 autocast where it runs (ours is float32), and our RANSAC on the same
+correspondences; scene-scale problems (2 m, 50 % outliers), the release's units.
+
+    python benchmarks/bench_pose.py --pointdsc [--sizes 256 1024] [--repeats 10]
 """
 import argparse
 import platform
@@ -29,14 +40,82 @@ def rot_err_deg(Rest, R):
     return float(np.rad2deg(rotation_error(np.asarray(Rest, np.float32), R.astype(np.float32))))
 
 
+def _timed(fn, repeats):
+    fn()                                       # compile / warm up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def bench_pointdsc(sizes, repeats):
+    import torch
+
+    from singref6d_jax.checkpoint import unflatten_tree
+    from singref6d_jax.convert.pointdsc import convert_state_dict
+    from singref6d_jax.models import pointdsc as P
+    from testing import references as R
+    from testing.machine import report
+
+    print(report())
+    print(f"jax {jax.__version__} ({jax.devices()[0].platform}), torch {torch.__version__} "
+          f"({torch.get_num_threads()} threads)")
+    m = R.calibrated_official_pointdsc(0, num_layers=12, num_channels=128, k=40).float()
+    sd = {k: v.numpy() for k, v in m.state_dict().items()}
+    flat, cfg = convert_state_dict(sd, {"k": 40})
+    cfg = P.PointDSCConfig(**{**cfg.to_dict(), "input_scale": 1.0})
+    var = unflatten_tree(flat)
+    f = jax.jit(P.apply, static_argnums=1)
+    rcfg = RansacConfig(inlier_threshold=0.1)
+    g = jax.jit(ransac, static_argnames=("cfg",))
+    print("N     ours f32 (ms)  official f32 (ms)  official bf16 (ms)  ratio f32  "
+          "ratio bf16  our RANSAC (ms)  rot err ours / official / RANSAC (deg)")
+    for n in sizes:
+        src, dst, T = R.pointdsc_problem(n, n, 0.5)
+        s32, d32 = src[None].astype(np.float32), dst[None].astype(np.float32)
+        st, dt = torch.tensor(s32), torch.tensor(d32)
+        data = {"corr_pos": R.pointdsc_corr_pos(st, dt), "src_keypts": st, "tgt_keypts": dt,
+                "testing": True}
+
+        def ours():
+            return jax.block_until_ready(f(var, cfg, s32, d32, None))
+
+        def official(bf16=False):
+            with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                return m(data)
+
+        def ours_ransac():
+            return jax.block_until_ready(g(jax.random.PRNGKey(0), s32[0], d32[0], cfg=rcfg))
+
+        t_o, t_r = _timed(ours, repeats), _timed(official, repeats)
+        try:
+            t_b = _timed(lambda: official(True), repeats)
+        except RuntimeError as err:    # the official power iteration's allclose(bf16, f32)
+            t_b, why = float("nan"), str(err).splitlines()[0]
+            print(f"  official under bf16 autocast fails: RuntimeError: {why}")
+        t_rs = _timed(ours_ransac, repeats)
+        e = [rot_err_deg(np.asarray(ours()["T"][0][:3, :3]), T[:3, :3]),
+             rot_err_deg(official()["final_trans"][0, :3, :3].float().numpy(), T[:3, :3]),
+             rot_err_deg(np.asarray(ours_ransac().T[:3, :3]), T[:3, :3])]
+        print(f"{n:<5} {t_o * 1e3:13.1f}  {t_r * 1e3:17.1f}  {t_b * 1e3:18.1f}  "
+              f"{t_r / t_o:9.2f}  {t_b / t_o:10.2f}  {t_rs * 1e3:15.1f}  "
+              + " / ".join(f"{x:.3f}" for x in e))
+
+
 def main():
     ap = argparse.ArgumentParser()
+    ap.add_argument("--pointdsc", action="store_true", help="PointDSC: ours vs official")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[256, 1024])
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--hypotheses", type=int, default=1024)
     ap.add_argument("--threshold", type=float, default=0.01)
     ap.add_argument("--open3d-iters", type=int, default=100000)
     ap.add_argument("--open3d-confidence", type=float, default=0.999)
     a = ap.parse_args()
+    if a.pointdsc:
+        return bench_pointdsc(a.sizes, a.repeats)
     import open3d as o3d
 
     cfg = RansacConfig(num_hypotheses=a.hypotheses, inlier_threshold=a.threshold)

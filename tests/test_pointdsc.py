@@ -220,3 +220,25 @@ def test_apply_traces_once_per_shape():
         f(var, src[None] + i, dst[None] + i, np.ones((1, 64), bool))
     f(var, np.stack([src, src]), np.stack([dst, dst]), np.ones((2, 64), bool))
     assert traces == [(1, 64, 3), (2, 64, 3)]
+
+
+def test_fewer_than_k_plus_one_runs_as_the_official_small_k_when_allowed():
+    # min_correspondences below k + 1: a pair with n <= k correspondences gets the official's
+    # k = n - 1 (every other correspondence is a seed's neighbour), padded slots ignored
+    m = _official(SMALL, seed=4)                   # k = 10; the official takes min(k, n - 1)
+    var, cfg = _ours(m, min_correspondences=5, nms_radius=0.05)
+    src, dst, _ = _pair(31, 9, 0.2)
+    pad_s, pad_d, ok = np.zeros((40, 3)), np.zeros((40, 3)), np.zeros(40, bool)
+    pad_s[:9], pad_d[:9], ok[:9] = src, dst, True
+    args = (pad_s[None].astype(np.float32), pad_d[None].astype(np.float32), ok[None])
+    out = jax.device_get(_apply(var, cfg, *args))
+    assert out["seed_active"][0].sum() == 0        # floor(9 * 0.1) = 0 seeds: too few
+    assert out["status"][0] == st.TOO_FEW_MATCHES and not out["valid"][0]
+    m.ratio, m.nms_radius = 0.25, 0.05
+    ref = _official_test(m, src, dst)
+    out = jax.device_get(_apply(var, P.PointDSCConfig(**{**cfg.to_dict(), "ratio": 0.25}),
+                                *args))
+    assert out["seed_active"][0].sum() == 2
+    np.testing.assert_array_equal(out["seeds"][0, :2], ref["seeds"][0].numpy())
+    np.testing.assert_array_equal(out["labels"][0][:9], ref["final_labels"][0].numpy() > 0)
+    np.testing.assert_allclose(out["T_raw"][0], ref["final_trans"][0].numpy(), atol=1e-5)

@@ -34,8 +34,9 @@ centring, the compatibility, the softmax, the BatchNorm statistics, the k-NN, th
 the fitness or the refinement); ``n`` above is the number of valid slots; the batch is
 vmapped (the official test path asserts batch 1) and the power iteration's early stop is
 per pair (the official one stops when the whole batch has converged); fewer valid slots
-than ``k + 1`` (or than one seed) give ``valid=False`` with status ``too_few_matches``
-instead of the official's smaller ``k``. Ties in the seed ranking go to the lower slot
+than ``min_correspondences`` (default ``k + 1``) or than one seed give ``valid=False`` with
+status ``too_few_matches`` (between the two, each seed's neighbourhood is the other valid
+slots: the official's ``k = n - 1``). Ties in the seed ranking go to the lower slot
 (the official sort leaves their order to torch).
 
 Units: the releases were trained on scenes (3DMatch: ``sigma_d`` 0.1 m; KITTI 1.2 m), our
@@ -96,6 +97,10 @@ class PointDSCConfig:
       divided back).
     min_inliers, min_inlier_fraction, min_span: acceptance, as :class:`~singref6d_jax.pose.
       RansacConfig`'s (inliers at ``inlier_threshold`` under the final pose).
+    min_correspondences: fewer valid correspondences give ``too_few_matches``; 0 (default)
+      means ``k + 1``. A smaller value runs pairs with ``n <= k`` as the official does (each
+      seed's neighbourhood is the other ``n - 1``), e.g. for SIFT's few matches at wide
+      viewpoint gaps; a pair needs one seed (``floor(n * ratio) >= 1``) in any case.
     """
     in_dim: int = 6
     num_layers: int = 12
@@ -112,6 +117,7 @@ class PointDSCConfig:
     min_inliers: int = 3
     min_inlier_fraction: float = 0.15
     min_span: float = 0.05
+    min_correspondences: int = 0
 
     def __post_init__(self):
         if self.in_dim not in (3, 6, 9):
@@ -132,6 +138,9 @@ class PointDSCConfig:
             raise ValueError(f"refine_iters: got {self.refine_iters}, expected >= 0")
         if self.min_inliers < 3:
             raise ValueError(f"min_inliers: got {self.min_inliers}, expected >= 3")
+        if self.min_correspondences < 0:
+            raise ValueError(f"min_correspondences: got {self.min_correspondences}, expected "
+                             ">= 0 (0: k + 1)")
         for name in ("min_inlier_fraction", "min_span"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name}: got {getattr(self, name)}, expected a fraction in "
@@ -148,6 +157,13 @@ class PointDSCConfig:
             raise ValueError(f"PointDSC config: unknown keys {unknown}, expected some of "
                              f"{sorted(names)}")
         return cls(**dict(d))
+
+    @property
+    def min_needed(self) -> int:
+        """Valid correspondences below which a pair is ``too_few_matches``: at least one seed
+        (``floor(n * ratio) >= 1``) and 3 points always, ``k + 1`` unless
+        ``min_correspondences`` says otherwise."""
+        return max(3, self.min_correspondences or self.k + 1)
 
     @property
     def arch(self) -> tuple[int, int, int]:
@@ -463,12 +479,15 @@ def _seed_transforms(cfg, seeds, active, f, src, dst, valid, sigma, k):
     """Per seed: its k-NN, the spectral weights and the weighted Procrustes; then fitness,
     the best seed, its transform and labels (the official ``cal_seed_trans``)."""
     nbr = _knn(f, valid, k)[seeds]                                  # [S, k]
+    # with fewer than k + 1 valid slots the padded neighbours drop out of the spectral
+    # matching: the official's k = n - 1 for that pair
+    nb_ok = valid[nbr].astype(f.dtype)
     kf = f[nbr]                                                     # [S, k, C]
     fM = jnp.maximum(1.0 - (1.0 - kf @ jnp.swapaxes(kf, -1, -2)) / sigma ** 2, 0.0)
     sk, tk = src[nbr], dst[nbr]                                     # [S, k, 3]
     dd = _pdist(sk) - _pdist(tk)
     sM = jnp.maximum(1.0 - jnp.square(dd) / np.float32(cfg.sigma_d) ** 2, 0.0)
-    M = fM * sM * (1.0 - jnp.eye(k, dtype=fM.dtype))
+    M = fM * sM * (1.0 - jnp.eye(k, dtype=fM.dtype)) * nb_ok[:, :, None] * nb_ok[:, None, :]
     w = _power(M, active, cfg.num_iterations)
     w = w / (jnp.sum(w, -1, keepdims=True) + 1e-6)
     Ts = _rigid(sk, tk, w)                                          # [S, 4, 4]
@@ -562,7 +581,7 @@ def _test_single(cfg, sigma, k, S, nf, logits, ds, src, dst, valid, active, n):
     support = (num >= cfg.min_inliers) & (num >= cfg.min_inlier_fraction * n)
     spans = span_ratio(src, inl, valid) >= cfg.min_span
     finite = jnp.all(jnp.isfinite(T))
-    enough = (n >= cfg.k + 1) & jnp.any(active)
+    enough = (n >= cfg.min_needed) & jnp.any(active)
     ok = enough & finite & support & spans
     status = jnp.where(support & ~spans, st.DEGENERATE_INLIERS, st.NO_CONSENSUS)
     status = jnp.where(~enough, st.TOO_FEW_MATCHES, status)

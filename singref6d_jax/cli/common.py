@@ -1,6 +1,6 @@
 """What the ``singref6d`` subcommands share: JAX's persistent compilation cache, the image /
-mask / depth readers, the weight options and the pipeline they load, and a parser's
-subcommands."""
+mask / depth readers, the weight (and registration) options and the pipeline they load,
+and a parser's subcommands."""
 
 from __future__ import annotations
 
@@ -82,7 +82,7 @@ def read_depth(path, hw, depth_scale: float = 0.001) -> np.ndarray:
     return d
 
 
-def _add_weight_args(p, depth_scale: bool = True):
+def _add_weight_args(p, depth_scale: bool = True, registration: bool = True):
     p.add_argument("--depth-weights", default=None, metavar="WEIGHTS",
                    help="Depth-Anything-V2 weights for the learned depth: a converted .npz, an "
                         "official .pth/.safetensors (converted once into the cache), a name "
@@ -96,6 +96,18 @@ def _add_weight_args(p, depth_scale: bool = True):
     p.add_argument("--loftr-weights", default=None, metavar="WEIGHTS",
                    help="LoFTR weights, in the same forms (e.g. loftr-outdoor); default: SIFT "
                         "matching")
+    if registration:
+        p.add_argument("--registration", default=None, choices=("ransac", "pointdsc"),
+                       help="robust registration of the matches: ransac (weighted-Procrustes "
+                            "RANSAC) or pointdsc (the paper's learned PointDSC, needs "
+                            "--pointdsc-weights; its refined pose and best seeds join "
+                            "RANSAC's hypotheses in the dense verification); default: "
+                            "pointdsc when --pointdsc-weights is given, else ransac")
+        p.add_argument("--pointdsc-weights", default=None, metavar="WEIGHTS",
+                       help="PointDSC weights: a converted or trained .npz, an official "
+                            "model_best.pkl (its config.json beside it) or a name from "
+                            "'singref6d weights list' (pointdsc-3dmatch, pointdsc-kitti); "
+                            "implies --registration pointdsc")
     p.add_argument("--depth-prior", action="store_true",
                    help="refine the learned depth with the given raw depth files")
     p.add_argument("--precision", default="auto", choices=("auto", "float32", "bfloat16"),
@@ -110,10 +122,28 @@ def _add_weight_args(p, depth_scale: bool = True):
                             "metres")
 
 
+def _registration(args) -> str:
+    """``--registration``, or when not given ``pointdsc`` if ``--pointdsc-weights`` is, else
+    ``ransac``; ``ValueError`` for ``pointdsc`` without weights or ``ransac`` with them."""
+    reg, w = getattr(args, "registration", None), getattr(args, "pointdsc_weights", None)
+    if reg is None:
+        return "pointdsc" if w is not None else "ransac"
+    if reg == "pointdsc" and w is None:
+        raise ValueError("--registration pointdsc: needs --pointdsc-weights (a converted .npz, "
+                         "an official model_best.pkl or a name such as pointdsc-3dmatch)")
+    if reg != "pointdsc" and w is not None:
+        raise ValueError(f"--pointdsc-weights: given with --registration {reg}, expected "
+                         "--registration pointdsc (or no --pointdsc-weights)")
+    return reg
+
+
 def _pipeline(args):
     from singref6d_jax.params import load_params
 
+    reg = _registration(args)
     params, config = load_params(args.depth_weights, args.scaler_ckpt, args.loftr_weights,
+                                 pointdsc_weights=getattr(args, "pointdsc_weights", None)
+                                 if reg == "pointdsc" else None,
                                  depth_prior=args.depth_prior)
     config = config.replace(precision=args.precision)
     if getattr(args, "depth_error", None) is not None:

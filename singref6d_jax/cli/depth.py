@@ -28,7 +28,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("image", help="RGB image file")
     p.add_argument("--out", default="outputs/depth", metavar="DIR",
                    help="output folder (default outputs/depth)")
-    _add_weight_args(p, depth_scale=False)
+    _add_weight_args(p, depth_scale=False, registration=False)
     return p
 
 

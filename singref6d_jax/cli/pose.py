@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from singref6d_jax.cli.common import _add_weight_args, _enable_compilation_cache, _pipeline
+from singref6d_jax.cli.common import (_add_weight_args, _enable_compilation_cache, _pipeline,
+                                      _registration)
 from singref6d_jax.cli.inputs import (CAMERA_HELP, PAIR_FILES, PAIR_IDS, _check_pair_files,
                                       _ids, _pair_batch, _read_list, read_models_info_box)
 
@@ -23,7 +24,8 @@ see singref6d_jax/status.py), "confidence" and "score" (the same, in [0, 1]), "T
 relative scale of the query depth to the reference depth estimated with the pose when a
 depth error is modelled, see --depth-error; 1 otherwise), "num_matches", "num_inliers",
 "timings" (seconds: read_s, infer_s; the first pair of an image size
-includes XLA compilation), "scene_id"/"im_id"/"obj_id" (defaults 0/0/1).
+includes XLA compilation), "scene_id"/"im_id"/"obj_id" (defaults 0/0/1), "depth",
+"matcher" and "registration" (ransac, or pointdsc with --pointdsc-weights) used.
 --out-csv writes the valid poses as BOP results rows (scene_id,im_id,obj_id,score,R,t,time;
 time = the summed seconds of all pairs of that image).
 
@@ -35,6 +37,9 @@ examples:
       --obj-id 3 --scene-id 2 --depth-weights dav2-metric-hypersim-vits \\
       --loftr-weights loftr-outdoor --out-csv singref6d_tyol-test.csv
   singref6d pose --list pairs.jsonl --out poses.json --out-csv results.csv
+  singref6d pose --query q.png --ref r.png --query-mask qm.png --ref-mask rm.png \\
+      --camera cam.json --query-depth qd.png --ref-depth rd.png \\
+      --registration pointdsc --pointdsc-weights pointdsc-3dmatch --out pose.json
 """
 
 
@@ -134,6 +139,7 @@ def run(args, enable_cache=_enable_compilation_cache, load_pipeline=_pipeline) -
                              + " (or give --list FILE)")
         items = [flags]
     _check_pair_files(items)                  # fail before loading any weights
+    _registration(args)                       # --registration pointdsc needs its weights
     if args.models_info:
         read_models_info_box(args.models_info, _ids(items[0])["obj_id"])
     from singref6d_jax.devices import setup_devices
@@ -254,7 +260,8 @@ def _pose_result(item: dict, out: dict, config, timings: dict) -> dict:
     in [0, 1] (0 when not valid) and ``score`` (= confidence, the BOP score), ``T_query``
     (4x4, metres; where not valid: a placeholder equal to ``T_ref``, not an estimate),
     ``R`` (9 numbers row-major) and ``t`` (mm) in BOP units (``None`` where not valid),
-    ``T_q2r``, match and inlier counts, ids, timings (seconds), the depth and matcher used."""
+    ``T_q2r``, match and inlier counts, ids, timings (seconds), the depth, matcher and
+    registration used."""
     from singref6d_jax.status import status_name
 
     valid = bool(np.asarray(out["valid"])[0])
@@ -272,7 +279,8 @@ def _pose_result(item: dict, out: dict, config, timings: dict) -> dict:
             "num_matches": int(np.sum(np.asarray(out["matches"].valid[0]))),
             "num_inliers": int(np.asarray(out["num_inliers"])[0]),
             "timings": {k: round(float(v), 6) for k, v in timings.items()},
-            "depth": config.depth, "matcher": config.matcher}
+            "depth": config.depth, "matcher": config.matcher,
+            "registration": config.registration}
 
 
 def _write_viz(path: Path, b: dict, out: dict, rec: dict, box, config) -> Path:

@@ -1,7 +1,8 @@
 """The command line of ``scripts/evaluate.py``: :func:`add_eval_args` (the options),
-:func:`pipeline_from_args` (``(PipelineConfig, params)`` of a depth/matcher setting, weights
-loaded only when the setting needs them) and :func:`main` (parse, then
-:func:`~singref6d_jax.evaluate.loop.run`).
+:func:`pipeline_from_args` (``(PipelineConfig, params)`` of a depth/matcher/registration
+setting, weights loaded only when the setting needs them) and :func:`main` (parse, then
+:func:`~singref6d_jax.evaluate.loop.run`, then :func:`record_registration`: the summary
+names the registration that ran and the weights given).
 """
 
 from __future__ import annotations
@@ -13,30 +14,52 @@ from singref6d_jax.evaluate.loop import SWEEP_PRESETS, run
 from singref6d_jax.evaluate.pairs import DATASETS, PRESETS
 from singref6d_jax.devices import add_device_args, setup_devices
 
-__all__ = ["add_eval_args", "pipeline_from_args", "main"]
+__all__ = ["add_eval_args", "pipeline_from_args", "registration_from_args",
+           "record_registration", "main"]
+
+# --registration's choices (singref6d_jax.pipeline.REGISTRATIONS, without importing JAX
+# for --help)
+REGISTRATION_CHOICES = ("ransac", "pointdsc")
+
+
+# the weight arguments resolved to a converted .npz, and the weights kind of each
+_WEIGHT_KINDS = {"depth_weights": "depth", "loftr_weights": "loftr",
+                 "pointdsc_weights": "pointdsc"}
 
 
 def pipeline_from_args(depth: str = "oracle", matcher: str = "sift", *,
                        depth_weights: str | None = None, scaler_ckpt: str | None = None,
                        loftr_weights: str | None = None, depth_prior: bool = False,
+                       registration: str = "ransac", pointdsc_weights: str | None = None,
                        load_params: Callable | None = None):
-    """``(PipelineConfig, params)`` for a depth/matcher setting.
+    """``(PipelineConfig, params)`` for a depth/matcher/registration setting.
 
-    Oracle depth + SIFT needs no weights (``params=None``). Otherwise the weight files the
-    setting needs must be given (``depth="learned"``: ``depth_weights``, optionally
-    ``scaler_ckpt`` (without it the scalers are untrained, i.e. vanilla DAv2);
-    ``matcher="loftr"``: ``loftr_weights``) and are read by
+    Oracle depth + SIFT + RANSAC needs no weights (``params=None``). Otherwise the weight
+    files the setting needs must be given (``depth="learned"``: ``depth_weights``,
+    optionally ``scaler_ckpt`` (without it the scalers are untrained, i.e. vanilla DAv2);
+    ``matcher="loftr"``: ``loftr_weights``; ``registration="pointdsc"``:
+    ``pointdsc_weights``), each a converted ``.npz``, an official file or a registry name
+    (:func:`singref6d_jax.weights.resolve_weights`), and are read by
     ``singref6d_jax.load_params(depth_weights=..., scaler_ckpt=..., loftr_weights=...)``
-    (imported only then; ``load_params`` replaces it, same signature), which returns
-    ``(params, PipelineConfig)`` with the model configs read from the weights' sidecars;
-    ``depth``, ``matcher`` and ``depth_prior`` are then set on that config.
+    (plus ``pointdsc_weights=...`` for PointDSC; imported only then; ``load_params``
+    replaces it, same signature), which returns ``(params, PipelineConfig)`` with the model
+    configs read from the weights' sidecars; ``depth``, ``matcher``, ``depth_prior`` and
+    ``registration`` are then set on that config. ``pointdsc_weights`` with
+    ``registration="ransac"`` is an error (a contradiction, not silently ignored).
     """
-    from singref6d_jax.pipeline import DEPTH_SOURCES, MATCHERS, PipelineConfig
+    from singref6d_jax.pipeline import DEPTH_SOURCES, MATCHERS, REGISTRATIONS, PipelineConfig
 
     if depth not in DEPTH_SOURCES:
         raise ValueError(f"depth: got {depth!r}, expected one of {DEPTH_SOURCES}")
     if matcher not in MATCHERS:
         raise ValueError(f"matcher: got {matcher!r}, expected one of {MATCHERS}")
+    if registration not in REGISTRATIONS:
+        raise ValueError(f"registration: got {registration!r}, expected one of "
+                         f"{REGISTRATIONS}")
+    if registration != "pointdsc" and pointdsc_weights is not None:
+        raise ValueError(f"pointdsc_weights: got {pointdsc_weights!r} with registration="
+                         f"{registration!r}, expected registration='pointdsc' "
+                         "(--registration pointdsc) or no PointDSC weights")
     need = []
     if depth == "learned":
         need += [("depth_weights", depth_weights)]
@@ -44,41 +67,43 @@ def pipeline_from_args(depth: str = "oracle", matcher: str = "sift", *,
             need += [("scaler_ckpt", scaler_ckpt)]
     if matcher == "loftr":
         need += [("loftr_weights", loftr_weights)]
+    if registration == "pointdsc":
+        need += [("pointdsc_weights", pointdsc_weights)]
+    resolved = {}
     for name, v in need:
         if v is None:
             raise ValueError(f"{name}: got None, expected a weight file for depth={depth!r}, "
-                             f"matcher={matcher!r} (--{name.replace('_', '-')})")
+                             f"matcher={matcher!r}, registration={registration!r} "
+                             f"(--{name.replace('_', '-')})")
         if name != "scaler_ckpt" and not (str(v).endswith(".npz") and os.path.exists(v)):
             # a registry name, hf:// spec or official file -> its converted .npz
             from singref6d_jax.weights import WeightsNotCachedError, resolve_weights
 
-            kind = "depth" if name == "depth_weights" else "loftr"
             try:
-                v = str(resolve_weights(v, kind, what=name))
+                v = str(resolve_weights(v, _WEIGHT_KINDS[name], what=name))
             except WeightsNotCachedError:
                 raise
             except FileNotFoundError:
                 raise ValueError(f"{name}: got {v!r}, which does not exist") from None
-            if name == "depth_weights":
-                depth_weights = v
-            else:
-                loftr_weights = v
         if not os.path.exists(v):
             raise ValueError(f"{name}: got {v!r}, which does not exist")
+        resolved[name] = v
     if not need:
         return PipelineConfig(depth=depth, matcher=matcher, depth_prior=depth_prior), None
     if load_params is None:
         from singref6d_jax.params import load_params
-    got = load_params(depth_weights=depth_weights if depth == "learned" else None,
-                      scaler_ckpt=scaler_ckpt if depth == "learned" else None,
-                      loftr_weights=loftr_weights if matcher == "loftr" else None)
+    kw = {} if registration != "pointdsc" else {"pointdsc_weights": resolved["pointdsc_weights"]}
+    got = load_params(depth_weights=resolved.get("depth_weights"),
+                      scaler_ckpt=resolved.get("scaler_ckpt"),
+                      loftr_weights=resolved.get("loftr_weights"), **kw)
     if not (isinstance(got, tuple) and len(got) == 2 and isinstance(got[1], PipelineConfig)):
         what = (f"a {len(got)}-tuple of ({', '.join(type(g).__name__ for g in got)})"
                 if isinstance(got, tuple) else f"a {type(got).__name__}")
         raise ValueError(f"load_params: returned {what}, expected (params, PipelineConfig) "
                          "as singref6d_jax.load_params returns")
     params, base = got
-    return base.replace(depth=depth, matcher=matcher, depth_prior=depth_prior), params
+    return base.replace(depth=depth, matcher=matcher, depth_prior=depth_prior,
+                        registration=registration), params
 
 
 def add_eval_args(p):
@@ -96,10 +121,21 @@ def add_eval_args(p):
     p.add_argument("--scaler-ckpt", default=None, help="token-scaler checkpoint directory")
     p.add_argument("--loftr-weights", default=None,
                    help="LoFTR weights: converted .npz, official file, registry name (weights list)")
+    p.add_argument("--registration", default=None, choices=REGISTRATION_CHOICES,
+                   help="the robust registration of the matches: ransac (our weighted-"
+                   "Procrustes RANSAC) or pointdsc (the paper's learned PointDSC, needs "
+                   "--pointdsc-weights; with the dense verification its pose and seeds join "
+                   "RANSAC's hypotheses, with --no-verify its pose alone is the estimate); "
+                   "default: pointdsc when --pointdsc-weights is given, else ransac")
+    p.add_argument("--pointdsc-weights", default=None,
+                   help="PointDSC weights: converted or trained .npz, official model_best.pkl, "
+                   "registry name (pointdsc-3dmatch, pointdsc-kitti); implies --registration "
+                   "pointdsc")
     p.add_argument("--depth-prior", action="store_true",
                    help="refine learned depth with the dataset depth (paper's depth prior)")
     p.add_argument("--no-verify", action="store_true",
-                   help="match-only RANSAC (the paper's pose stage): no dense verification")
+                   help="no dense verification: match-only RANSAC (the paper's pose stage), "
+                   "or PointDSC's pose alone with --registration pointdsc")
     p.add_argument("--depth-error", type=float, default=None,
                    help="relative depth error the pose stage models (PipelineConfig."
                    "depth_error; default: 0 for oracle depth, 0.03 for learned depth)")
@@ -154,11 +190,14 @@ def main(argv=None) -> dict:
     args = add_eval_args(argparse.ArgumentParser(
         description="SingRef6D-JAX evaluation (BOP metrics)")).parse_args(argv)
     devices = setup_devices(args)
+    registration = registration_from_args(args.registration, args.pointdsc_weights)
     config, params = pipeline_from_args(args.depth, args.matcher,
                                         depth_weights=args.depth_weights,
                                         scaler_ckpt=args.scaler_ckpt,
                                         loftr_weights=args.loftr_weights,
-                                        depth_prior=args.depth_prior)
+                                        depth_prior=args.depth_prior,
+                                        registration=registration,
+                                        pointdsc_weights=args.pointdsc_weights)
     if args.no_verify:
         config = config.replace(verify=None)
     if args.depth_error is not None:
@@ -182,9 +221,87 @@ def main(argv=None) -> dict:
             if args.dataset != "bop":
                 raise ValueError(f"{flag}: only for dataset 'bop', got {args.dataset!r}")
             lk[key] = v
-    return run(args.dataset, root=args.root, out=args.out, n_pairs=args.pairs,
-               seed=args.seed, config=config, params=params, preset=args.preset,
-               pair_list=args.pair_list, batch_size=args.batch_size, hw=tuple(args.size),
-               angles=args.angles, gap_frame=args.gap_frame,
-               min_visib_fract=args.min_visib_fract, loader_kwargs=lk,
-               progress=not args.no_progress, depth_noise=args.depth_noise, devices=devices)
+    doc = run(args.dataset, root=args.root, out=args.out, n_pairs=args.pairs,
+              seed=args.seed, config=config, params=params, preset=args.preset,
+              pair_list=args.pair_list, batch_size=args.batch_size, hw=tuple(args.size),
+              angles=args.angles, gap_frame=args.gap_frame,
+              min_visib_fract=args.min_visib_fract, loader_kwargs=lk,
+              progress=not args.no_progress, depth_noise=args.depth_noise, devices=devices)
+    weights = {"depth": args.depth_weights if args.depth == "learned" else None,
+               "scaler": args.scaler_ckpt if args.depth == "learned" else None,
+               "loftr": args.loftr_weights if args.matcher == "loftr" else None,
+               "pointdsc": args.pointdsc_weights if registration == "pointdsc" else None}
+    return record_registration(doc, config, weights)
+
+
+def registration_from_args(registration: str | None, pointdsc_weights) -> str:
+    """The registration of ``--registration`` / ``--pointdsc-weights``: the option's value,
+    or when it is not given ``"pointdsc"`` if PointDSC weights are, else ``"ransac"``.
+    ``--registration ransac`` with ``--pointdsc-weights`` is an error."""
+    if registration is None:
+        return "pointdsc" if pointdsc_weights is not None else "ransac"
+    if registration != "pointdsc" and pointdsc_weights is not None:
+        raise ValueError(f"--pointdsc-weights: given with --registration {registration}, "
+                         "expected --registration pointdsc (or no --pointdsc-weights)")
+    return registration
+
+
+def _registration_line(doc: dict) -> str:
+    """The markdown sentence naming the registration (and the weights) a run used."""
+    reg, verify, w = doc["registration"], doc["verify"], doc["weights"]
+    if reg == "pointdsc":
+        line = f"Registration: PointDSC (weights `{w.get('pointdsc')}`), " + (
+            "its refined pose and best seeds joining RANSAC's hypotheses in the dense "
+            "verification." if verify else "its pose alone (no dense verification).")
+    else:
+        line = "Registration: RANSAC (weighted Procrustes)" + (
+            ", then the dense verification." if verify else ", match-only (no dense "
+            "verification).")
+    names = {"depth": "depth", "scaler": "token scalers", "loftr": "LoFTR"}
+    given = [f"{names[k]} `{v}`" for k, v in w.items() if v is not None and k in names]
+    return line + (" Weights: " + ", ".join(given) + "." if given else "")
+
+
+def _add_line(md: str, line: str) -> str:
+    head, sep, rest = md.partition("\n\n")
+    return head + "\n\n" + line + ("\n\n" + rest if sep else "\n")
+
+
+def record_registration(doc: dict, config, weights: dict) -> dict:
+    """Record which registration ran, whether the dense verification did and the weights
+    given (``{"depth", "scaler", "loftr", "pointdsc"}``: the specs as given, ``None`` where
+    unused) in the summary of :func:`~.loop.run`'s ``doc``: its top-level
+    ``registration``, ``verify`` and ``weights`` and a ``Registration: ...`` sentence under
+    ``summary.md``'s title; for the ``depth-noise`` sweep, in each condition's summary and
+    in ``sweep.json`` / ``sweep.md``. Returns ``doc`` (updated)."""
+    import jax
+
+    from singref6d_jax.evaluate.io import write_json, write_text
+
+    rec = {"registration": config.registration, "verify": config.verify is not None,
+           "weights": {k: (None if v is None else str(v)) for k, v in weights.items()}}
+    line = _registration_line(rec)
+    writer = jax.process_index() == 0
+    doc.update(rec)
+    if "conditions" in doc:                     # the depth-noise sweep: one run per condition
+        jobs = [(c["summary"], None) for c in doc["conditions"].values()]
+        jobs.append((doc["files"]["sweep_json"], doc))
+        md_files = [os.path.join(os.path.dirname(c["summary"]), "summary.md")
+                    for c in doc["conditions"].values()] + [doc["files"]["sweep_md"]]
+    else:
+        jobs = [(doc["files"]["summary_json"], doc)]
+        md_files = [doc["files"]["summary_md"]]
+    if writer:
+        import json
+
+        for path, d in jobs:
+            if d is None:
+                with open(path) as f:
+                    d = json.load(f)
+                d.update(rec)
+            write_json(path, d)
+        for path in md_files:
+            with open(path) as f:
+                write_text(path, _add_line(f.read(), line))
+        print(line)
+    return doc

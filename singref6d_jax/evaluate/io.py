@@ -91,7 +91,7 @@ def bop_method_name(config=None, method: str | None = None) -> str:
     """The ``METHOD`` part of a BOP results file name.
 
     ``method=None``: ``singref6d-{matcher}-{depth}`` of ``config`` (``None``: oracle depth +
-    SIFT). A given ``method`` is sanitised by one rule: every character other than ASCII
+    SIFT), with ``-pointdsc`` appended when ``config`` registers with PointDSC. A given ``method`` is sanitised by one rule: every character other than ASCII
     letters, digits and ``-`` becomes ``-`` (bop_toolkit splits the name on ``_`` and the
     extension on ``.``), e.g. ``"my_method v2.1"`` -> ``"my-method-v2-1"``.
     """
@@ -99,6 +99,8 @@ def bop_method_name(config=None, method: str | None = None) -> str:
         matcher = "sift" if config is None else config.matcher
         depth = "oracle" if config is None else config.depth
         method = f"singref6d-{matcher}-{depth}"
+        if getattr(config, "registration", "ransac") == "pointdsc":
+            method += "-pointdsc"
     out = "".join(c if c in _BOP_NAME_OK or c == "-" else "-" for c in str(method))
     if not out.strip("-"):
         raise ValueError(f"method: got {method!r}, expected a name with letters or digits")

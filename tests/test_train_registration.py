@@ -332,3 +332,19 @@ def test_lr_schedule_per_epoch():
     assert float(sched(0)) == pytest.approx(1e-4) and float(sched(4)) == pytest.approx(1e-4)
     assert float(sched(5)) == pytest.approx(0.99e-4) and float(sched(12)) == pytest.approx(
         1e-4 * 0.99 ** 2)
+
+
+def test_committed_checkpoint_loads():
+    """benchmarks/checkpoints/pointdsc_synthetic.npz (benchmarks/pointdsc_training.md): small,
+    read by P.load, the release architecture, trained on the seeds outside the evaluation's."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks/checkpoints/pointdsc_synthetic.npz"
+    if not path.exists():
+        pytest.skip("no committed PointDSC checkpoint")
+    assert path.stat().st_size < 10 * 2 ** 20
+    variables, cfg = P.load(path)
+    assert (cfg.num_layers, cfg.num_channels, cfg.k) == (12, 128, 40)
+    side = json.loads(path.with_suffix(".json").read_text())
+    seeds = side["config"]["extra"]["trained"]["data_seeds"]
+    assert not set(seeds.values()) & set(D.EVAL_SEEDS)

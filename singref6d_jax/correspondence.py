@@ -132,7 +132,9 @@ def pose_from_matches(key, m: Matches, depth_q, depth_r, K_q, K_r, T_ref,
             res = ransac(key, p_q, p_r, ok, weight, cfg, verify=verifier,
                          inlier_threshold=threshold, extra_hypotheses=(Tx, okx))
     n_m = jnp.sum(m.valid)
-    no_depth = (res.status == st.TOO_FEW_MATCHES) & (n_m >= 3)
+    # too few because the depth is missing at the matches, not because they are few (a
+    # learned registration may need more than 3 points: its own too_few_matches stands)
+    no_depth = (res.status == st.TOO_FEW_MATCHES) & (n_m >= 3) & (jnp.sum(ok) < 3)
     res = res._replace(status=jnp.where(no_depth, st.NO_DEPTH_AT_MATCHES, res.status))
     T, scale = res.T, jnp.float32(1.0)
     if depth_error and cfg.max_scale > 0:

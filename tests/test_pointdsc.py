@@ -242,3 +242,29 @@ def test_fewer_than_k_plus_one_runs_as_the_official_small_k_when_allowed():
     np.testing.assert_array_equal(out["seeds"][0, :2], ref["seeds"][0].numpy())
     np.testing.assert_array_equal(out["labels"][0][:9], ref["final_labels"][0].numpy() > 0)
     np.testing.assert_allclose(out["T_raw"][0], ref["final_trans"][0].numpy(), atol=1e-5)
+
+
+def test_too_few_for_pointdsc_is_too_few_matches_not_missing_depth():
+    # 6 matches with depth on both sides: enough for RANSAC, too few for PointDSC (k + 1 = 11)
+    from singref6d_jax.correspondence import pose_from_matches
+    from singref6d_jax.matching.padded import Matches
+
+    m = _official(SMALL, seed=6)
+    var, cfg = _ours(m)
+    r = np.random.default_rng(0)
+    uv = np.zeros((32, 2), np.float32)
+    uv[:6] = r.uniform(10, 50, (6, 2))
+    valid = np.arange(32) < 6
+    mt = Matches(jnp.asarray(uv), jnp.asarray(uv), jnp.ones(32), jnp.asarray(valid))
+    depth = jnp.full((64, 64), 0.5)
+    K = jnp.asarray([[60.0, 0, 32], [0, 60.0, 32], [0, 0, 1]])
+
+    def register(s, d, ok):
+        return jax.tree_util.tree_map(lambda a: a[0], P.apply(var, cfg, s[None], d[None],
+                                                              ok[None]))
+
+    out = pose_from_matches(jax.random.PRNGKey(0), mt, depth, depth, K, K, jnp.eye(4),
+                            register=register)
+    assert int(out.solve.status) == st.TOO_FEW_MATCHES and not bool(out.solve.valid)
+    ransac_out = pose_from_matches(jax.random.PRNGKey(0), mt, depth, depth, K, K, jnp.eye(4))
+    assert bool(ransac_out.solve.valid)              # the same 6 matches carry a RANSAC pose

@@ -335,13 +335,12 @@ def test_lr_schedule_per_epoch():
 
 
 def test_committed_checkpoint_loads():
-    """benchmarks/checkpoints/pointdsc_synthetic.npz (benchmarks/pointdsc_training.md): small,
+    """benchmarks/checkpoints/pointdsc_synthetic.npz (benchmarks/RESULTS.md, PointDSC): small,
     read by P.load, the release architecture, trained on the seeds outside the evaluation's."""
     from pathlib import Path
 
     path = Path(__file__).resolve().parents[1] / "benchmarks/checkpoints/pointdsc_synthetic.npz"
-    if not path.exists():
-        pytest.skip("no committed PointDSC checkpoint")
+    assert path.exists(), f"{path}: the committed checkpoint is missing"
     assert path.stat().st_size < 10 * 2 ** 20
     variables, cfg = P.load(path)
     assert (cfg.num_layers, cfg.num_channels, cfg.k) == (12, 128, 40)

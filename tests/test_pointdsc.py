@@ -242,6 +242,12 @@ def test_fewer_than_k_plus_one_runs_as_the_official_small_k_when_allowed():
     np.testing.assert_array_equal(out["seeds"][0, :2], ref["seeds"][0].numpy())
     np.testing.assert_array_equal(out["labels"][0][:9], ref["final_labels"][0].numpy() > 0)
     np.testing.assert_allclose(out["T_raw"][0], ref["final_trans"][0].numpy(), atol=1e-5)
+    # min_seeds 2 at ratio 0.1: the two best NMS seeds, i.e. the official run at ratio 0.25
+    more = jax.device_get(_apply(var, P.PointDSCConfig(**{**cfg.to_dict(), "min_seeds": 2}),
+                                 *args))
+    assert more["seed_active"][0].sum() == 2
+    np.testing.assert_array_equal(more["seeds"][0, :2], ref["seeds"][0].numpy())
+    np.testing.assert_allclose(more["T_raw"][0], ref["final_trans"][0].numpy(), atol=1e-5)
 
 
 def test_too_few_for_pointdsc_is_too_few_matches_not_missing_depth():

@@ -100,7 +100,10 @@ class PointDSCConfig:
     min_correspondences: fewer valid correspondences give ``too_few_matches``; 0 (default)
       means ``k + 1``. A smaller value runs pairs with ``n <= k`` as the official does (each
       seed's neighbourhood is the other ``n - 1``), e.g. for SIFT's few matches at wide
-      viewpoint gaps; a pair needs one seed (``floor(n * ratio) >= 1``) in any case.
+      viewpoint gaps; a pair needs one seed in any case.
+    min_seeds: at least this many seeds (at most ``n``) where ``floor(n * ratio)`` is fewer;
+      0 (default) is the official rule, under which fewer than ``1 / ratio``
+      correspondences have no seed (``too_few_matches``).
     """
     in_dim: int = 6
     num_layers: int = 12
@@ -118,6 +121,7 @@ class PointDSCConfig:
     min_inlier_fraction: float = 0.15
     min_span: float = 0.05
     min_correspondences: int = 0
+    min_seeds: int = 0
 
     def __post_init__(self):
         if self.in_dim not in (3, 6, 9):
@@ -138,6 +142,9 @@ class PointDSCConfig:
             raise ValueError(f"refine_iters: got {self.refine_iters}, expected >= 0")
         if self.min_inliers < 3:
             raise ValueError(f"min_inliers: got {self.min_inliers}, expected >= 3")
+        if self.min_seeds < 0:
+            raise ValueError(f"min_seeds: got {self.min_seeds}, expected >= 0 (0: the "
+                             "official floor(n * ratio))")
         if self.min_correspondences < 0:
             raise ValueError(f"min_correspondences: got {self.min_correspondences}, expected "
                              ">= 0 (0: k + 1)")
@@ -160,9 +167,9 @@ class PointDSCConfig:
 
     @property
     def min_needed(self) -> int:
-        """Valid correspondences below which a pair is ``too_few_matches``: at least one seed
-        (``floor(n * ratio) >= 1``) and 3 points always, ``k + 1`` unless
-        ``min_correspondences`` says otherwise."""
+        """Valid correspondences below which a pair is ``too_few_matches``: 3 points always,
+        ``k + 1`` unless ``min_correspondences`` says otherwise (and a pair without a seed,
+        see ``min_seeds``, is too few as well)."""
         return max(3, self.min_correspondences or self.k + 1)
 
     @property
@@ -440,7 +447,8 @@ def _count(n, ratio):
 
 def _static_sizes(cfg: PointDSCConfig, n_slots: int) -> tuple[int, int]:
     """(seed slots, neighbours) for ``n_slots`` correspondence slots."""
-    return max(1, int(_count(n_slots, cfg.ratio))), max(1, min(cfg.k, n_slots - 1))
+    seeds = max(1, int(_count(n_slots, cfg.ratio)), min(cfg.min_seeds, n_slots))
+    return seeds, max(1, min(cfg.k, n_slots - 1))
 
 
 def _nms_seeds(dist, scores, valid, radius, num):
@@ -540,7 +548,8 @@ def _network(variables, cfg, src, dst, valid, train):
 
 def _active(cfg, valid, S):
     n = jnp.sum(valid, -1).astype(jnp.int32)
-    return jnp.arange(S)[None, :] < _count(n, cfg.ratio)[:, None], n
+    num = jnp.maximum(_count(n, cfg.ratio), jnp.minimum(cfg.min_seeds, n))
+    return jnp.arange(S)[None, :] < num[:, None], n
 
 
 def forward_train(variables: Mapping, cfg: PointDSCConfig, src, dst, valid=None):

@@ -459,10 +459,11 @@ def _nms_seeds(dist, scores, valid, radius, num):
     return jax.lax.top_k(jnp.where(valid, key, -jnp.inf), num)[1]
 
 
-def _knn(f, valid, k):
-    """The ``k`` nearest neighbours in feature space (``2 - 2 fᵢ·fⱼ``), self excluded as the
-    official (the nearest of ``k + 1`` dropped); ``[N, k]``."""
-    d = 2.0 - 2.0 * (f @ f.T)
+def _knn(rows, f, valid, k):
+    """The ``k`` nearest neighbours in feature space (``2 - 2 fᵢ·fⱼ``) of the slots ``rows``
+    (the seeds: the official computes every row and keeps the seeds'), self excluded as the
+    official (the nearest of ``k + 1`` dropped); ``[len(rows), k]``."""
+    d = 2.0 - 2.0 * (f[rows] @ f.T)
     d = jnp.where(valid[None, :], d, jnp.inf)
     return jax.lax.top_k(-d, k + 1)[1][:, 1:]
 
@@ -486,7 +487,7 @@ def _power(M, active, iters):
 def _seed_transforms(cfg, seeds, active, f, src, dst, valid, sigma, k):
     """Per seed: its k-NN, the spectral weights and the weighted Procrustes; then fitness,
     the best seed, its transform and labels (the official ``cal_seed_trans``)."""
-    nbr = _knn(f, valid, k)[seeds]                                  # [S, k]
+    nbr = _knn(seeds, f, valid, k)                                  # [S, k]
     # with fewer than k + 1 valid slots the padded neighbours drop out of the spectral
     # matching: the official's k = n - 1 for that pair
     nb_ok = valid[nbr].astype(f.dtype)

@@ -388,8 +388,13 @@ def corr_pos(cfg: PointDSCConfig, src, dst, valid):
 
 
 def _pdist(x):
-    """``|x_i - x_j|`` over the last-but-one axis (as the official: norm of differences)."""
-    return jnp.sqrt(jnp.sum(jnp.square(x[..., :, None, :] - x[..., None, :, :]), -1))
+    """``|x_i - x_j|`` over the last-but-one axis (as the official: the norm of the
+    differences), summed coordinate by coordinate: one fused loop over ``[..., N, N]``
+    (XLA:CPU lays the ``[..., N, N, 3]`` reduction out ~30x slower)."""
+    out = 0.0
+    for c in range(x.shape[-1]):
+        out = out + jnp.square(x[..., :, None, c] - x[..., None, :, c])
+    return jnp.sqrt(out)
 
 
 def compatibility(src, dst, valid, sigma_d):
@@ -456,16 +461,16 @@ def _nms_seeds(dist, scores, valid, radius, num):
     ``score * is_local_max``; the ``num`` best slots (invalid slots last)."""
     rel = (scores[:, None] >= scores[None, :]) | (dist >= radius) | ~valid[None, :]
     key = scores * jnp.all(rel, -1).astype(scores.dtype)
-    return jax.lax.top_k(jnp.where(valid, key, -jnp.inf), num)[1]
+    return jax.lax.top_k(jnp.where(valid, key, _NEG), num)[1]
 
 
 def _knn(rows, f, valid, k):
     """The ``k`` nearest neighbours in feature space (``2 - 2 fᵢ·fⱼ``) of the slots ``rows``
     (the seeds: the official computes every row and keeps the seeds'), self excluded as the
     official (the nearest of ``k + 1`` dropped); ``[len(rows), k]``."""
-    d = 2.0 - 2.0 * (f[rows] @ f.T)
-    d = jnp.where(valid[None, :], d, jnp.inf)
-    return jax.lax.top_k(-d, k + 1)[1][:, 1:]
+    d = jnp.where(valid[None, :], -(2.0 - 2.0 * (f[rows] @ f.T)), _NEG)
+    # the barrier keeps XLA from folding the slice into the TopK (10x slower on CPU)
+    return jax.lax.optimization_barrier(jax.lax.top_k(d, k + 1)[1])[:, 1:]
 
 
 def _power(M, active, iters):
@@ -568,7 +573,7 @@ def forward_train(variables: Mapping, cfg: PointDSCConfig, src, dst, valid=None)
     M = jnp.where(vv, M, 0.0)
     S, k = _static_sizes(cfg, Nn)
     active, _ = _active(cfg, valid, S)
-    seeds = jax.lax.top_k(jnp.where(valid, logits, -jnp.inf), S)[1]
+    seeds = jax.lax.top_k(jnp.where(valid, logits, _NEG), S)[1]
     Ts, _, best, _ = jax.vmap(
         lambda sd, a, f, s, d, v: _seed_transforms(cfg, sd, a, f, s, d, v, sigma, k))(
         seeds, active, nf, src, dst, valid)

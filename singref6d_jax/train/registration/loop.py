@@ -47,7 +47,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import time
 from pathlib import Path
 from typing import Callable, Mapping
@@ -61,6 +60,7 @@ import optax
 from singref6d_jax.models import pointdsc as P
 from singref6d_jax.train.checkpoint import Checkpointer
 from singref6d_jax.train.logging import MetricsLogger
+from singref6d_jax.train.loop import _write_json   # the depth trainer's atomic JSON writer
 from singref6d_jax.train.registration.config import RegistrationTrainConfig, config_to_dict
 from singref6d_jax.train.registration.data import augment, dataset_id
 from singref6d_jax.train.registration.losses import (classification_loss,
@@ -286,12 +286,6 @@ class RunResult:
     curves: list
     eval: dict
     summary: dict
-
-
-def _write_json(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True))
-    tmp.replace(path)
 
 
 def _write_curves(out: Path, curves: list) -> None:

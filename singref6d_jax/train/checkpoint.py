@@ -14,7 +14,7 @@ import warnings
 from pathlib import Path
 from typing import Mapping
 
-__all__ = ["Checkpointer"]
+__all__ = ["Checkpointer", "check_resume"]
 
 
 class Checkpointer:
@@ -78,3 +78,13 @@ class Checkpointer:
         self.manager.close()
 
 
+def check_resume(saved: dict, expected: dict, keys, step, directory, hint: str) -> None:
+    """Refuse to resume from checkpoint ``step`` in ``directory`` when its metadata
+    ``saved`` differs from this run's ``expected`` at any of ``keys`` (the ``ValueError``
+    names the key, both values and ``hint``, e.g. ``"--no-resume"``)."""
+    for k in keys:
+        if saved.get(k) != expected[k]:
+            raise ValueError(
+                f"resume: checkpoint step {step} in {directory} was written "
+                f"with {k}={saved.get(k)!r}, this run has {k}={expected[k]!r}; "
+                f"use a fresh out_dir or {hint}")

@@ -20,7 +20,7 @@ from typing import Callable, Mapping
 import jax
 from jax.sharding import Mesh
 
-from singref6d_jax.train.checkpoint import Checkpointer
+from singref6d_jax.train.checkpoint import Checkpointer, check_resume
 from singref6d_jax.train.config import TrainConfig, config_to_dict
 from singref6d_jax.train.data import Prefetcher, build_datasets, train_batches
 from singref6d_jax.train.evaluation import evaluate
@@ -170,12 +170,8 @@ def run(cfg: TrainConfig, *, model: ModelSpec | None = None, train_ds=None, eval
         got = ckpt.restore_latest(trainer.abstract_state(state))
         if got is not None:
             rstate, rmeta, rstep = got
-            for k in _RESUME_KEYS:
-                if rmeta.get(k) != meta_base[k]:
-                    raise ValueError(
-                        f"resume: checkpoint step {rstep} in {ckpt.directory} was written "
-                        f"with {k}={rmeta.get(k)!r}, this run has {k}={meta_base[k]!r}; "
-                        "use a fresh out_dir or --no-resume")
+            check_resume(rmeta, meta_base, _RESUME_KEYS, rstep, ckpt.directory,
+                         "--no-resume")
             state, start, resumed_from = rstate, int(rmeta["step"]), rstep
     elif ckpt.steps():
         raise ValueError(f"resume: got --no-resume but {ckpt.directory} already holds "

@@ -58,7 +58,7 @@ import jax.numpy as jnp
 import optax
 
 from singref6d_jax.models import pointdsc as P
-from singref6d_jax.train.checkpoint import Checkpointer
+from singref6d_jax.train.checkpoint import Checkpointer, check_resume
 from singref6d_jax.train.logging import MetricsLogger
 from singref6d_jax.train.loop import _write_json   # the depth trainer's atomic JSON writer
 from singref6d_jax.train.registration.config import RegistrationTrainConfig, config_to_dict
@@ -350,12 +350,8 @@ def run(cfg: RegistrationTrainConfig, data: Mapping, *, variables: Mapping | Non
         got = ckpt.restore_latest(abstract)
         if got is not None:
             rstate, rmeta, rstep = got
-            for k in _RESUME_KEYS:
-                if rmeta.get(k) != meta_base[k]:
-                    raise ValueError(
-                        f"resume: checkpoint step {rstep} in {ckpt.directory} was written "
-                        f"with {k}={rmeta.get(k)!r}, this run has {k}={meta_base[k]!r}; use "
-                        "a fresh out_dir or resume=False")
+            check_resume(rmeta, meta_base, _RESUME_KEYS, rstep, ckpt.directory,
+                         "resume=False")
             state, start, resumed_from = rstate, int(rmeta["step"]), rstep
             best = dict(rmeta.get("best", best))
             curves = [r for r in rmeta.get("curves", []) if r["step"] <= start]

@@ -34,7 +34,11 @@ STATUS_WHY = {
 
 
 def add_demo_args(p):
-    """Register the demo's command-line options on an ``argparse`` parser."""
+    """Register the demo's command-line options on an ``argparse`` parser (the
+    registration options are ``singref6d pose``'s: ``--registration {ransac,pointdsc}``,
+    ``--pointdsc-weights``)."""
+    from singref6d_jax.cli.common import _add_registration_args
+
     p.add_argument("--out", default="outputs/demo", help="output folder (result.json, demo.png)")
     p.add_argument("--object", default="box", choices=OBJECT_KINDS,
                    help="synthetic object shape (default box)")
@@ -52,28 +56,43 @@ def add_demo_args(p):
     p.add_argument("--scaler-ckpt", default=None, help="trained token scalers (scaler.npz)")
     p.add_argument("--loftr-weights", default=None,
                    help="LoFTR weights (converted .npz, official file or registry name): use depth-aware LoFTR instead of SIFT")
+    _add_registration_args(p)
     return p
 
 
 def run_demo_args(args) -> dict:
-    """:func:`run_demo` from parsed :func:`add_demo_args` options."""
+    """:func:`run_demo` from parsed :func:`add_demo_args` options. ``--registration`` /
+    ``--pointdsc-weights`` follow ``singref6d pose``'s rule
+    (:func:`singref6d_jax.cli.common._registration`: the weights imply pointdsc;
+    ``ValueError`` for pointdsc without weights or ransac with them), checked before
+    anything is rendered or loaded."""
+    from singref6d_jax.cli.common import _registration
+
+    _registration(args)
     return run_demo(args.out, args.object, args.axis, args.angle, args.seed, tuple(args.size),
                     args.hypotheses, args.threshold, depth_weights=args.depth_weights,
-                    scaler_ckpt=args.scaler_ckpt, loftr_weights=args.loftr_weights)
+                    scaler_ckpt=args.scaler_ckpt, loftr_weights=args.loftr_weights,
+                    pointdsc_weights=args.pointdsc_weights)
 
 
 def run_demo(out: str | Path = "outputs/demo", object: str = "box", axis: str = "z",
              angle: float = 30.0, seed: int = 0, size=(480, 640), hypotheses: int = 1024,
              threshold: float = 0.01, verbose: bool = True, *, depth_weights=None,
-             scaler_ckpt=None, loftr_weights=None) -> dict:
+             scaler_ckpt=None, loftr_weights=None, pointdsc_weights=None) -> dict:
     """Run the demo through :func:`singref6d_jax.infer`; write ``result.json`` and
     ``demo.png`` under ``out``.
 
     Without weight files: the renderer's exact depth (oracle; the paper's "GT depth" rows)
     and OpenCV SIFT inside the object masks (the paper's SIFT baseline). With converted
     weights (``depth_weights``, optionally ``scaler_ckpt``; ``loftr_weights``) the learned
-    depth and/or depth-aware LoFTR replace them. The report says which was used. Returns
-    the dict written to ``result.json``: ``valid``, ``status`` (a name of
+    depth and/or depth-aware LoFTR replace them; the matches are registered with RANSAC,
+    or with PointDSC given ``pointdsc_weights`` (its refined pose and best seeds join
+    RANSAC's hypotheses in the dense verification). Each weights argument takes what
+    :func:`singref6d_jax.load_params` takes (a converted ``.npz``, an official file, a
+    registry name). The report says which was used. Returns
+    the dict written to ``result.json``: ``depth``, ``matcher``, ``registration``
+    (``"ransac"`` or ``"pointdsc"``) and ``pointdsc_weights`` (as given; ``None`` for
+    RANSAC), ``valid``, ``status`` (a name of
     :data:`~singref6d_jax.status.STATUS_NAMES`), ``confidence`` and, for a valid pose only,
     the rotation / translation errors and ``T_query_est`` (``None`` for a failed pair:
     its placeholder pose is not an estimate, so no error is reported or drawn).
@@ -88,15 +107,18 @@ def run_demo(out: str | Path = "outputs/demo", object: str = "box", axis: str = 
     t["render_s"] = time.perf_counter() - t0
 
     ransac = RansacConfig(num_hypotheses=hypotheses, inlier_threshold=threshold)
-    if depth_weights or loftr_weights:
+    if depth_weights or loftr_weights or pointdsc_weights:
         from singref6d_jax.params import load_params
 
-        params, config = load_params(depth_weights, scaler_ckpt, loftr_weights, ransac=ransac)
+        params, config = load_params(depth_weights, scaler_ckpt, loftr_weights,
+                                     pointdsc_weights=pointdsc_weights, ransac=ransac)
     else:
         params, config = None, PipelineConfig(depth="oracle", matcher="sift", ransac=ransac)
     t["load_s"] = time.perf_counter() - t0 - t["render_s"]
     depth_used = "learned (DAv2 + token scalers)" if config.depth == "learned" else "oracle (renderer)"
     matcher_used = "depth-aware LoFTR" if config.matcher == "loftr" else "SIFT"
+    registration_used = (f"PointDSC (weights {pointdsc_weights})"
+                         if config.registration == "pointdsc" else "RANSAC")
     batch = {"query_rgb": pair.query.rgb[None], "ref_rgb": pair.ref.rgb[None],
              "query_mask": pair.query.mask[None], "ref_mask": pair.ref.mask[None],
              "K_query": pair.query.K[None], "K_ref": pair.ref.K[None],
@@ -121,7 +143,8 @@ def run_demo(out: str | Path = "outputs/demo", object: str = "box", axis: str = 
     tra_err = float(translation_error(T_est, T_gt)) if valid else None
     result = {
         "object": object, "axis": axis, "angle_deg": angle, "seed": seed,
-        "depth": depth_used, "matcher": matcher_used,
+        "depth": depth_used, "matcher": matcher_used, "registration": config.registration,
+        "pointdsc_weights": None if pointdsc_weights is None else str(pointdsc_weights),
         "valid": valid, "status": status, "confidence": confidence,
         "rotation_error_deg": rot_err, "translation_error_m": tra_err,
         "num_matches": int(np.sum(m.valid)), "num_inliers": int(res["num_inliers"][0]),
@@ -146,7 +169,8 @@ def run_demo(out: str | Path = "outputs/demo", object: str = "box", axis: str = 
                 depth_title=f"query depth, {size}x{size} ROI crop ({depth_used.split()[0]})")
     if verbose:
         print(f"SingRef6D-JAX demo ({object}, query rotated {angle:g} deg about {axis}; "
-              f"depth: {depth_used}, matcher: {matcher_used}, device: {result['device']})")
+              f"depth: {depth_used}, matcher: {matcher_used}, registration: "
+              f"{registration_used}, device: {result['device']})")
         print(f"  matches {result['num_matches']}, inliers {result['num_inliers']}, "
               f"valid {result['valid']}, status {status}")
         if valid:

@@ -15,6 +15,10 @@
   matching kornia config is :func:`testing.references.kornia_loftr_config` with
   ``small=True``, built from these widths.
 
+* :func:`small_pose_stage`: a ``PipelineConfig`` with its pose stage on 64 x 64 crops and
+  :data:`FAST_VERIFY`, for tests of the plumbing around a loaded pipeline (the PointDSC
+  command lines and demo): none of the suite's ``pose-256`` programs is compiled.
+
 Tests derive variants with ``.replace(...)`` / ``dataclasses.replace`` (e.g. a relative head,
 a threshold of 0) rather than declaring new configs.
 """
@@ -26,7 +30,8 @@ from singref6d_jax.models.loftr.loftr import LoFTRConfig
 from singref6d_jax.models.token_scaler import TokenScalerConfig
 from singref6d_jax.verify import VerifyConfig
 
-__all__ = ["TINY_DAV2", "TINY_SCALER", "TINY_LOFTR", "SMALL_LOFTR", "FAST_VERIFY"]
+__all__ = ["TINY_DAV2", "TINY_SCALER", "TINY_LOFTR", "SMALL_LOFTR", "FAST_VERIFY",
+           "small_pose_stage"]
 
 TINY_DAV2 = dav2.get_config("vits", metric=True, max_depth=10.0, depth=4, layer_idx=(0, 1, 2, 3),
                             embed_dim=48, num_heads=2, features=16, out_channels=(8, 16, 32, 48),
@@ -41,3 +46,12 @@ TINY_LOFTR = LoFTRConfig(initial_dim=16, block_dims=(16, 24, 32), coarse_nhead=2
 SMALL_LOFTR = LoFTRConfig(initial_dim=32, block_dims=(32, 48, 64))
 
 FAST_VERIFY = VerifyConfig(geometric=0, perturb_top=0, climb_rounds=0)
+
+
+def small_pose_stage(config, crop_size: int = 64):
+    """``config`` (a ``PipelineConfig``, e.g. what a command line loaded) with the ROI crops
+    ``crop_size`` x ``crop_size`` pixels and the dense check :data:`FAST_VERIFY` (no
+    verification stays none); every other field, the registration and its weights' config
+    included, as given."""
+    return config.replace(crop_size=crop_size,
+                          verify=None if config.verify is None else FAST_VERIFY)

@@ -11,9 +11,12 @@ import pytest
 from singref6d_jax import demo as demo_mod
 from singref6d_jax import viz
 from singref6d_jax.status import NO_CONSENSUS, STATUS_NAMES
+from testing.configs import small_pose_stage
 from testing.reuse import reusing
 
 ROOT = Path(__file__).resolve().parents[1]
+# the trained PointDSC checkpoint (benchmarks/RESULTS.md, PointDSC), with its .json sidecar
+POINTDSC = ROOT / "benchmarks" / "checkpoints" / "pointdsc_synthetic.npz"
 
 
 @pytest.fixture(scope="module")
@@ -83,6 +86,8 @@ def test_demo_recovers_default_pose(default_run):
     png = (out / "demo.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
     assert "rotation error" in stdout and "status ok" in stdout
+    assert res["registration"] == "ransac" and res["pointdsc_weights"] is None
+    assert "registration: RANSAC," in stdout
 
 
 def test_demo_invalid_pose_says_why_and_prints_no_errors(invalid_run):
@@ -141,3 +146,71 @@ def test_demo_figure_of_an_invalid_pose_is_titled_invalid(invalid_run):
     assert len(q.lines) == 12                                   # ground truth only
     assert q.get_legend_handles_labels()[1] == ["ground truth"]
     assert any(t.get_text().startswith("invalid: no_consensus") for t in q.texts)
+
+
+# ------------------------------------------------------------ --registration / --pointdsc-weights
+
+def _options(parser, dests=("registration", "pointdsc_weights")):
+    return {a.dest: (a.option_strings, a.choices, a.default, a.metavar, a.help)
+            for a in parser._actions if a.dest in dests}
+
+
+def test_demo_registration_options_parse_as_pose_s():
+    import argparse
+
+    from singref6d_jax import cli
+
+    subs = cli._subparsers(cli.build_parser())
+    demo_opts = _options(subs["demo"])
+    assert set(demo_opts) == {"registration", "pointdsc_weights"}
+    assert demo_opts == _options(subs["pose"])              # the same options, the same help
+    ap = demo_mod.add_demo_args(argparse.ArgumentParser())  # scripts/demo.py's parser
+    assert _options(ap) == demo_opts
+    args = ap.parse_args([])
+    assert (args.registration, args.pointdsc_weights) == (None, None)
+    args = ap.parse_args(["--registration", "pointdsc", "--pointdsc-weights", "w.npz"])
+    assert (args.registration, args.pointdsc_weights) == ("pointdsc", "w.npz")
+    with pytest.raises(SystemExit), contextlib.redirect_stderr(io.StringIO()):
+        ap.parse_args(["--registration", "icp"])
+
+
+def test_demo_registration_errors_before_anything_runs(tmp_path, capsys):
+    from singref6d_jax import cli
+
+    out = tmp_path / "demo"
+    assert cli.main(["demo", "--registration", "pointdsc", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "singref6d demo: error: --registration pointdsc: needs --pointdsc-weights" in err
+    assert cli.main(["demo", "--registration", "ransac", "--pointdsc-weights", str(POINTDSC),
+                     "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert ("singref6d demo: error: --pointdsc-weights: given with --registration ransac, "
+            "expected --registration pointdsc") in err
+    main = runpy.run_path(str(ROOT / "scripts" / "demo.py"))["main"]
+    with pytest.raises(ValueError, match="--registration pointdsc: needs --pointdsc-weights"):
+        main(["--registration", "pointdsc", "--out", str(out)])
+    assert not out.exists()                                  # nothing rendered or written
+
+
+def test_demo_with_pointdsc_weights(tmp_path, pipeline_infer):
+    """``scripts/demo.py --pointdsc-weights`` (implying ``--registration pointdsc``) with the
+    trained checkpoint, end to end on small images: the demo's loader reads the weights and
+    its pipeline registers with PointDSC, run here on 64 x 64 crops with ``FAST_VERIFY``
+    (:func:`testing.configs.small_pose_stage`: none of the ``pose-256`` programs)."""
+    seen = []
+
+    def small(params, batch, config):
+        seen.append((config, params))
+        return pipeline_infer(params, batch, small_pose_stage(config))
+
+    out, res, saved, stdout, figs = _demo_run(tmp_path, small, [
+        "--out", str(tmp_path), "--size", "96", "128", "--pointdsc-weights", str(POINTDSC)])
+    assert seen and all(c.registration == "pointdsc" and c.pointdsc is not None
+                        and set(p) == {"pointdsc"} for c, p in seen)
+    assert saved["registration"] == "pointdsc" and saved["pointdsc_weights"] == str(POINTDSC)
+    assert saved["matcher"] == "SIFT" and saved["depth"].startswith("oracle")
+    assert f"registration: PointDSC (weights {POINTDSC})" in stdout
+    assert saved["valid"] is True and saved["status"] == "ok"
+    assert saved["rotation_error_deg"] < 10.0 and saved["translation_error_m"] < 0.02
+    assert np.all(np.isfinite(np.asarray(saved["T_query_est"])))
+    assert len(figs) == 1 and (out / "demo.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -20,10 +20,9 @@ from singref6d_jax.data.synthetic import make_pair
 from singref6d_jax.evaluate import cli as ev_cli
 from singref6d_jax.models import pointdsc as P
 from singref6d_jax.pipeline import REGISTRATIONS
-from testing.configs import FAST_VERIFY
+from testing.configs import small_pose_stage
 
 TINY = P.PointDSCConfig(num_layers=2, num_channels=16, k=8)
-CROP = 64
 
 
 @pytest.fixture(scope="module")
@@ -63,10 +62,6 @@ def test_pipeline_from_args_pointdsc(tiny_npz, tmp_path):
         _registration(SimpleNamespace(registration="pointdsc", pointdsc_weights=None))
 
 
-def _small(config):
-    return config.replace(crop_size=CROP, verify=None if config.verify is None else FAST_VERIFY)
-
-
 def test_pose_command_with_pointdsc(tiny_npz, tmp_path, monkeypatch, capsys):
     pair = make_pair("box", angle_deg=20, hw=(96, 128), distance=0.3, seed=0)
     f = {}
@@ -88,7 +83,7 @@ def test_pose_command_with_pointdsc(tiny_npz, tmp_path, monkeypatch, capsys):
     def small_pipeline(args):                     # the real loader, then small crops
         params, config = real(args)
         seen.append(config)
-        return params, _small(config)
+        return params, small_pose_stage(config)
 
     monkeypatch.setattr(cli, "_pipeline", small_pipeline)
     base = ["pose"] + [a for k in ("query", "ref", "query_mask", "ref_mask", "camera",
@@ -121,7 +116,7 @@ def test_evaluate_command_pointdsc_alone(tiny_npz, tmp_path, monkeypatch):
     def small(*a, **kw):                          # the real loader, then small crops
         calls.append(kw)
         cfg, params = real(*a, **kw)
-        return _small(cfg), params
+        return small_pose_stage(cfg), params
 
     monkeypatch.setattr(ev_cli, "pipeline_from_args", small)
     seen, real_infer = [], pipeline.infer

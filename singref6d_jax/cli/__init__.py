@@ -18,9 +18,9 @@
 ``--depth-weights`` / ``--loftr-weights`` take a converted ``.npz``, an official file
 (converted once into the cache), a registry name (``weights list``) or
 ``hf://owner/repo/file[@rev]``. Without ``--depth-weights`` the pipeline needs depth files (oracle depth); without
-``--loftr-weights`` it matches with SIFT. ``pose --pointdsc-weights`` (the same forms, e.g.
-``pointdsc-3dmatch``) registers the matches with PointDSC (``--registration pointdsc``,
-implied by the weights; default ``ransac``). JAX's persistent compilation cache is enabled,
+``--loftr-weights`` it matches with SIFT. ``pose`` / ``demo`` ``--pointdsc-weights`` (the
+same forms, e.g. ``pointdsc-3dmatch``) registers the matches with PointDSC
+(``--registration pointdsc``, implied by the weights; default ``ransac``). JAX's persistent compilation cache is enabled,
 so repeated runs do not recompile.
 """
 

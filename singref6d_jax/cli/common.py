@@ -97,17 +97,7 @@ def _add_weight_args(p, depth_scale: bool = True, registration: bool = True):
                    help="LoFTR weights, in the same forms (e.g. loftr-outdoor); default: SIFT "
                         "matching")
     if registration:
-        p.add_argument("--registration", default=None, choices=("ransac", "pointdsc"),
-                       help="robust registration of the matches: ransac (weighted-Procrustes "
-                            "RANSAC) or pointdsc (the paper's learned PointDSC, needs "
-                            "--pointdsc-weights; its refined pose and best seeds join "
-                            "RANSAC's hypotheses in the dense verification); default: "
-                            "pointdsc when --pointdsc-weights is given, else ransac")
-        p.add_argument("--pointdsc-weights", default=None, metavar="WEIGHTS",
-                       help="PointDSC weights: a converted or trained .npz, an official "
-                            "model_best.pkl (its config.json beside it) or a name from "
-                            "'singref6d weights list' (pointdsc-3dmatch, pointdsc-kitti); "
-                            "implies --registration pointdsc")
+        _add_registration_args(p)
     p.add_argument("--depth-prior", action="store_true",
                    help="refine the learned depth with the given raw depth files")
     p.add_argument("--precision", default="auto", choices=("auto", "float32", "bfloat16"),
@@ -120,6 +110,22 @@ def _add_weight_args(p, depth_scale: bool = True, registration: bool = True):
                        help="metres per unit of 16-bit depth PNGs (default: a BOP camera's "
                             "depth_scale / 1000, else 0.001 = millimetres); .npy depth is "
                             "metres")
+
+
+def _add_registration_args(p):
+    """``--registration {ransac,pointdsc}`` and ``--pointdsc-weights WEIGHTS`` on the
+    parser ``p`` (``pose``, ``demo``); :func:`_registration` reads them."""
+    p.add_argument("--registration", default=None, choices=("ransac", "pointdsc"),
+                   help="robust registration of the matches: ransac (weighted-Procrustes "
+                        "RANSAC) or pointdsc (the paper's learned PointDSC, needs "
+                        "--pointdsc-weights; its refined pose and best seeds join "
+                        "RANSAC's hypotheses in the dense verification); default: "
+                        "pointdsc when --pointdsc-weights is given, else ransac")
+    p.add_argument("--pointdsc-weights", default=None, metavar="WEIGHTS",
+                   help="PointDSC weights: a converted or trained .npz, an official "
+                        "model_best.pkl (its config.json beside it) or a name from "
+                        "'singref6d weights list' (pointdsc-3dmatch, pointdsc-kitti); "
+                        "implies --registration pointdsc")
 
 
 def _registration(args) -> str:

@@ -6,11 +6,14 @@ import argparse
 
 DEMO_EPILOG = """\
 Renders a synthetic textured object twice (reference, and the query rotated by --angle
-about --axis), estimates the query pose and writes OUT/result.json and OUT/demo.png.
+about --axis), estimates the query pose and writes OUT/result.json and OUT/demo.png;
+result.json names the depth, matcher and registration used ("registration": ransac, or
+pointdsc with --pointdsc-weights, and "pointdsc_weights").
 
 examples:
   singref6d demo
   singref6d demo --object mug --axis y --angle 45 --out outputs/mug
+  singref6d demo --pointdsc-weights benchmarks/checkpoints/pointdsc_synthetic.npz
 """
 
 

@@ -35,6 +35,8 @@ BATCH = 3
 # test_command_line runs the command's own default configuration
 CFG = PipelineConfig(depth="oracle", matcher="sift", verify=FAST_VERIFY)
 PNG = b"\x89PNG\r\n\x1a\n"
+# run's weights record of a setting without weight files (the command line's, for CFG)
+NO_WEIGHTS = {"depth": None, "scaler": None, "loftr": None, "pointdsc": None}
 
 
 def _csv_rows(path):
@@ -180,7 +182,12 @@ def test_synthetic_end_to_end_csv_summary_bins_and_failures(tmp_path, pipeline_i
     assert o["ar_mssd"] >= 0.25 - 1e-9        # at least that pair at every threshold
     saved = json.loads((out_dir / "summary.json").read_text())
     assert saved["counts"] == doc["counts"]
+    # the registration in the setting; no weights record when run is given none
+    assert saved["setting"] == doc["setting"] and doc["setting"]["registration"] == "ransac"
+    assert "weights" not in doc["setting"]
     md = (out_dir / "summary.md").read_text()
+    assert md.startswith("# Evaluation: synthetic\n\nRegistration: RANSAC (weighted "
+                         "Procrustes), then the dense verification.\n\nPairs attempted 4")
     assert "| Matcher | Depth | AR | VSD | MSSD | MSPD | ADD |" in md
     assert "| SIFT | Manual (GT) |" in md and "[3pi/4, pi]" in md
     assert "## Failures by status" in md and f"| no_consensus | {fbs['no_consensus']} |" in md
@@ -196,6 +203,38 @@ def test_synthetic_end_to_end_csv_summary_bins_and_failures(tmp_path, pipeline_i
     # the pair list written is the one given
     assert [s.to_json() for s in ev.load_specs(doc["files"]["pairs"])] == \
         [s.to_json() for s in specs]
+
+
+def test_run_checks_its_weights_record_before_running(tmp_path):
+    calls = []
+
+    def infer_fn(params, batch, config):
+        calls.append(1)
+        raise AssertionError("nothing runs for a bad weights record")
+
+    out = tmp_path / "never"
+    for weights, match in (
+            ({"pointdsc": "w.npz"}, r"weights: got pointdsc='w.npz' with "
+                                    r"config.registration='ransac', expected pointdsc=None"),
+            ({"loftr": "l.npz", "depth": None}, r"weights: got loftr='l.npz' with "
+                                                r"config.matcher='sift'"),
+            ({"dav2": "d.npz"}, r"weights: got the keys \['dav2'\], expected some of"),
+            (["w.npz"], r"weights: got a list, expected a mapping")):
+        for preset in (None, "depth-noise"):
+            with pytest.raises(ValueError, match=match):
+                ev.run("synthetic", out=str(out), n_pairs=1, config=CFG, hw=HW,
+                       preset=preset, progress=False, verbose=False, infer_fn=infer_fn,
+                       weights=weights)
+    assert not calls and not out.exists()
+    # the sentence of a PointDSC setting, with and without its weights recorded
+    pdsc = {"registration": "pointdsc", "verify": False}
+    assert ev.report.registration_line(pdsc) == \
+        "Registration: PointDSC, its pose alone (no dense verification)."
+    assert ev.report.registration_line({**pdsc, "verify": True, "weights": {
+        **NO_WEIGHTS, "pointdsc": "p.npz", "loftr": "l.npz"}}) == (
+        "Registration: PointDSC (weights `p.npz`), its refined pose and best seeds joining "
+        "RANSAC's hypotheses in the dense verification. Weights: LoFTR `l.npz`.")
+    assert ev.report.registration_line({"verify": True}) is None     # an older summary
 
 
 def test_viewpoint_gap_preset(tmp_path, pipeline_infer):
@@ -431,11 +470,20 @@ def test_command_line(tmp_path, pipeline_infer, monkeypatch, capsys):
                    str(tmp_path / "cli"), "--no-progress"])
     assert doc["counts"]["attempted"] == 2 and doc["seed"] == 5
     assert doc["setting"] == {"matcher": "sift", "depth": "oracle", "depth_prior": False,
-                              "crop_size": 256, "verify": True, "precision": {}}
+                              "crop_size": 256, "verify": True, "precision": {},
+                              "registration": "ransac", "weights": NO_WEIGHTS}
+    assert json.loads((tmp_path / "cli" / "summary.json").read_text())["setting"] == \
+        doc["setting"]
+    assert (tmp_path / "cli" / "summary.md").read_text().startswith(
+        "# Evaluation: synthetic\n\nRegistration: RANSAC (weighted Procrustes), then the "
+        "dense verification.\n\nPairs attempted 2")
     off = ev.main(["--dataset", "synthetic", "--pairs", "2", "--seed", "5", "--size",
                    str(HW[0]), str(HW[1]), "--batch-size", str(BATCH), "--out",
                    str(tmp_path / "cli_nv"), "--no-progress", "--no-verify"])
     assert off["setting"]["verify"] is False and off["counts"]["attempted"] == 2
+    assert off["setting"]["registration"] == "ransac"
+    assert "Registration: RANSAC (weighted Procrustes), match-only (no dense verification)." \
+        in (tmp_path / "cli_nv" / "summary.md").read_text()
     assert (tmp_path / "cli" / "singref6d-sift-oracle_synthetic-test.csv").exists()
     with pytest.raises(ValueError, match="--sensor.*only for dataset 'bop'"):
         ev.main(["--sensor", "photoneo", "--out", str(tmp_path / "y")])
@@ -732,15 +780,25 @@ def test_depth_noise_reaches_infer_only_and_ceiling_is_recorded(tmp_path, pipeli
     # the sweep preset: one run per condition, each in its folder, and the table
     doc = ev.run("synthetic", out=str(tmp_path / "sweep"), pair_list=str(plist),
                  preset="depth-noise", config=CFG, hw=HW, batch_size=BATCH, progress=False,
-                 verbose=False, infer_fn=pipeline_infer)
+                 verbose=False, infer_fn=pipeline_infer, weights=NO_WEIGHTS)
     assert list(doc["conditions"]) == list(DEPTH_NOISE_CONDITIONS)
     assert doc["conditions"]["exact"]["depth_noise"] is None
     assert "ceiling" not in doc["conditions"]["exact"]["overall"]
     assert "ceiling" in doc["conditions"]["poor"]["overall"]
     md = (tmp_path / "sweep" / "sweep.md").read_text()
+    line = "Registration: RANSAC (weighted Procrustes), then the dense verification."
+    assert md.startswith("# Depth-noise sweep\n\n" + line + "\n\n")
+    setting = {"matcher": "sift", "depth": "oracle", "depth_prior": False, "crop_size": 256,
+               "verify": True, "precision": {}, "registration": "ransac",
+               "weights": NO_WEIGHTS}
+    assert doc["setting"] == setting
+    assert json.loads((tmp_path / "sweep" / "sweep.json").read_text())["setting"] == setting
     for name in DEPTH_NOISE_CONDITIONS:
         assert f"| {name} |" in md
-        assert (tmp_path / "sweep" / name / "summary.md").is_file()
+        assert (tmp_path / "sweep" / name / "summary.md").read_text().startswith(
+            "# Evaluation: synthetic\n\n" + line + "\n\n")
+        summary = json.loads((tmp_path / "sweep" / name / "summary.json").read_text())
+        assert summary["setting"] == setting
     summ = (tmp_path / "sweep" / "typical" / "summary.md").read_text()
     assert "ceiling AR" in summ and "scale=0.03,smooth=0.03,noise=0.003" in summ
     with pytest.raises(ValueError, match="depth_noise.*preset 'depth-noise'"):

@@ -133,11 +133,13 @@ def test_evaluate_command_pointdsc_alone(tiny_npz, tmp_path, monkeypatch):
     assert calls[-1]["registration"] == "pointdsc"
     assert seen and all(c.registration == "pointdsc" and c.verify is None for c in seen)
     assert doc["counts"]["attempted"] == 2
-    assert doc["registration"] == "pointdsc" and doc["verify"] is False
-    assert doc["weights"]["pointdsc"] == tiny_npz and doc["weights"]["loftr"] is None
+    # the loop records the registration and the weights in the setting, written once
+    weights = {"depth": None, "scaler": None, "loftr": None, "pointdsc": tiny_npz}
+    assert doc["setting"]["registration"] == "pointdsc" and doc["setting"]["verify"] is False
+    assert doc["setting"]["weights"] == weights
+    assert not {"registration", "verify", "weights"} & set(doc)
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["registration"] == "pointdsc" and summary["weights"]["pointdsc"] == tiny_npz
-    assert summary["setting"]["verify"] is False
+    assert summary["setting"] == doc["setting"]
     md = (out / "summary.md").read_text()
     assert md.startswith("# Evaluation: synthetic\n\nRegistration: PointDSC")
     assert "its pose alone (no dense verification)" in md and tiny_npz in md

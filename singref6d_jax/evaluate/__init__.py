@@ -54,8 +54,10 @@ Outputs of :func:`run` (under ``out``):
 * ``summary.json`` / ``summary.md`` — the paper's table layout (Matcher, Depth, AR, VSD,
   MSSD, MSPD, ADD in percent, plus pairs / valid / false valid), a "failures by status"
   table, the binned-by-viewpoint table, a per-object table (objects named by
-  :func:`object_names`; ``object_names`` in the JSON) and the counts;
-  ``recall_curves.png`` (recall vs threshold).
+  :func:`object_names`; ``object_names`` in the JSON) and the counts; the JSON's
+  ``setting`` (matcher, depth, depth prior, crop size, verification, precision,
+  ``registration`` and, when :func:`run` is given them, the ``weights``), named in words
+  under ``summary.md``'s title; ``recall_curves.png`` (recall vs threshold).
 * preset ``viewpoint-gap``: also ``viewpoint_gap.{md,json,png}`` (AR and ADD per axis and
   angle, the median rotation error, and false-valid counts and failures by status per
   cell), and a viewpoint-gap section in ``summary.md`` that names the rotation frame of

@@ -1,8 +1,8 @@
 """The command line of ``scripts/evaluate.py``: :func:`add_eval_args` (the options),
 :func:`pipeline_from_args` (``(PipelineConfig, params)`` of a depth/matcher/registration
 setting, weights loaded only when the setting needs them) and :func:`main` (parse, then
-:func:`~singref6d_jax.evaluate.loop.run`, then :func:`record_registration`: the summary
-names the registration that ran and the weights given).
+:func:`~singref6d_jax.evaluate.loop.run`, given the weights to record: the summary's
+``setting`` names the registration that ran and the weights given).
 """
 
 from __future__ import annotations
@@ -14,8 +14,7 @@ from singref6d_jax.evaluate.loop import SWEEP_PRESETS, run
 from singref6d_jax.evaluate.pairs import DATASETS, PRESETS
 from singref6d_jax.devices import add_device_args, setup_devices
 
-__all__ = ["add_eval_args", "pipeline_from_args", "registration_from_args",
-           "record_registration", "main"]
+__all__ = ["add_eval_args", "pipeline_from_args", "registration_from_args", "main"]
 
 # --registration's choices (singref6d_jax.pipeline.REGISTRATIONS, without importing JAX
 # for --help)
@@ -184,7 +183,9 @@ def add_eval_args(p):
 
 
 def main(argv=None) -> dict:
-    """Parse the command line (see :func:`add_eval_args`) and :func:`~.loop.run`."""
+    """Parse the command line (see :func:`add_eval_args`) and :func:`~.loop.run` (given
+    ``weights``: the weight options as given, ``None`` for the parts the setting does not
+    run); returns its summary document."""
     import argparse
 
     args = add_eval_args(argparse.ArgumentParser(
@@ -221,17 +222,17 @@ def main(argv=None) -> dict:
             if args.dataset != "bop":
                 raise ValueError(f"{flag}: only for dataset 'bop', got {args.dataset!r}")
             lk[key] = v
-    doc = run(args.dataset, root=args.root, out=args.out, n_pairs=args.pairs,
-              seed=args.seed, config=config, params=params, preset=args.preset,
-              pair_list=args.pair_list, batch_size=args.batch_size, hw=tuple(args.size),
-              angles=args.angles, gap_frame=args.gap_frame,
-              min_visib_fract=args.min_visib_fract, loader_kwargs=lk,
-              progress=not args.no_progress, depth_noise=args.depth_noise, devices=devices)
     weights = {"depth": args.depth_weights if args.depth == "learned" else None,
                "scaler": args.scaler_ckpt if args.depth == "learned" else None,
                "loftr": args.loftr_weights if args.matcher == "loftr" else None,
                "pointdsc": args.pointdsc_weights if registration == "pointdsc" else None}
-    return record_registration(doc, config, weights)
+    return run(args.dataset, root=args.root, out=args.out, n_pairs=args.pairs,
+               seed=args.seed, config=config, params=params, preset=args.preset,
+               pair_list=args.pair_list, batch_size=args.batch_size, hw=tuple(args.size),
+               angles=args.angles, gap_frame=args.gap_frame,
+               min_visib_fract=args.min_visib_fract, loader_kwargs=lk,
+               progress=not args.no_progress, depth_noise=args.depth_noise, devices=devices,
+               weights=weights)
 
 
 def registration_from_args(registration: str | None, pointdsc_weights) -> str:
@@ -244,64 +245,3 @@ def registration_from_args(registration: str | None, pointdsc_weights) -> str:
         raise ValueError(f"--pointdsc-weights: given with --registration {registration}, "
                          "expected --registration pointdsc (or no --pointdsc-weights)")
     return registration
-
-
-def _registration_line(doc: dict) -> str:
-    """The markdown sentence naming the registration (and the weights) a run used."""
-    reg, verify, w = doc["registration"], doc["verify"], doc["weights"]
-    if reg == "pointdsc":
-        line = f"Registration: PointDSC (weights `{w.get('pointdsc')}`), " + (
-            "its refined pose and best seeds joining RANSAC's hypotheses in the dense "
-            "verification." if verify else "its pose alone (no dense verification).")
-    else:
-        line = "Registration: RANSAC (weighted Procrustes)" + (
-            ", then the dense verification." if verify else ", match-only (no dense "
-            "verification).")
-    names = {"depth": "depth", "scaler": "token scalers", "loftr": "LoFTR"}
-    given = [f"{names[k]} `{v}`" for k, v in w.items() if v is not None and k in names]
-    return line + (" Weights: " + ", ".join(given) + "." if given else "")
-
-
-def _add_line(md: str, line: str) -> str:
-    head, sep, rest = md.partition("\n\n")
-    return head + "\n\n" + line + ("\n\n" + rest if sep else "\n")
-
-
-def record_registration(doc: dict, config, weights: dict) -> dict:
-    """Record which registration ran, whether the dense verification did and the weights
-    given (``{"depth", "scaler", "loftr", "pointdsc"}``: the specs as given, ``None`` where
-    unused) in the summary of :func:`~.loop.run`'s ``doc``: its top-level
-    ``registration``, ``verify`` and ``weights`` and a ``Registration: ...`` sentence under
-    ``summary.md``'s title; for the ``depth-noise`` sweep, in each condition's summary and
-    in ``sweep.json`` / ``sweep.md``. Returns ``doc`` (updated)."""
-    import jax
-
-    from singref6d_jax.evaluate.io import write_json, write_text
-
-    rec = {"registration": config.registration, "verify": config.verify is not None,
-           "weights": {k: (None if v is None else str(v)) for k, v in weights.items()}}
-    line = _registration_line(rec)
-    writer = jax.process_index() == 0
-    doc.update(rec)
-    if "conditions" in doc:                     # the depth-noise sweep: one run per condition
-        jobs = [(c["summary"], None) for c in doc["conditions"].values()]
-        jobs.append((doc["files"]["sweep_json"], doc))
-        md_files = [os.path.join(os.path.dirname(c["summary"]), "summary.md")
-                    for c in doc["conditions"].values()] + [doc["files"]["sweep_md"]]
-    else:
-        jobs = [(doc["files"]["summary_json"], doc)]
-        md_files = [doc["files"]["summary_md"]]
-    if writer:
-        import json
-
-        for path, d in jobs:
-            if d is None:
-                with open(path) as f:
-                    d = json.load(f)
-                d.update(rec)
-            write_json(path, d)
-        for path in md_files:
-            with open(path) as f:
-                write_text(path, _add_line(f.read(), line))
-        print(line)
-    return doc

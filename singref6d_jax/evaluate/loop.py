@@ -24,10 +24,13 @@ from singref6d_jax.evaluate.report import (binned_table, object_names, plot_reca
                                            plot_viewpoint_gap, summary_markdown,
                                            sweep_markdown, viewpoint_gap_table)
 
-__all__ = ["make_batches", "evaluate_pairs", "run", "SWEEP_PRESETS"]
+__all__ = ["make_batches", "evaluate_pairs", "run", "SWEEP_PRESETS", "WEIGHT_KEYS"]
 
 # presets that sweep evaluation conditions (the pair presets are :data:`.pairs.PRESETS`)
 SWEEP_PRESETS = ("depth-noise",)
+
+# the weights a setting may be given (run's ``weights``, recorded in the summary's setting)
+WEIGHT_KEYS = ("depth", "scaler", "loftr", "pointdsc")
 
 
 _BATCH_KEYS = ("query_rgb", "ref_rgb", "query_mask", "ref_mask", "K_query", "K_ref",
@@ -225,6 +228,39 @@ def _compute_dtypes(config) -> dict:
     return out
 
 
+def _setting(config, weights: Mapping | None) -> dict:
+    """The summary's ``setting``: what was evaluated -- matcher, depth, depth prior, crop
+    size, dense verification (bool), the compute dtypes (:func:`_compute_dtypes`), the
+    registration (``config.registration``: ``"ransac"`` or ``"pointdsc"``) and, when
+    ``weights`` is given, ``weights``: ``{"depth", "scaler", "loftr", "pointdsc"}``, each the
+    spec as given (``str``) or ``None``. ``ValueError`` for a ``weights`` that is not such a
+    mapping, or that names weights for a part the setting does not run (LoFTR weights with
+    SIFT, PointDSC weights with RANSAC, ...): a record of weights that did not run."""
+    setting = {"matcher": config.matcher, "depth": config.depth,
+               "depth_prior": config.depth_prior, "crop_size": config.crop_size,
+               "verify": config.verify is not None, "precision": _compute_dtypes(config),
+               "registration": config.registration}
+    if weights is None:
+        return setting
+    if not isinstance(weights, Mapping):
+        raise ValueError(f"weights: got a {type(weights).__name__}, expected a mapping of "
+                         f"some of {WEIGHT_KEYS} to the weights given (or None)")
+    unknown = [k for k in weights if k not in WEIGHT_KEYS]
+    if unknown:
+        raise ValueError(f"weights: got the keys {unknown}, expected some of {WEIGHT_KEYS}")
+    runs = {"depth": ("depth", "learned"), "scaler": ("depth", "learned"),
+            "loftr": ("matcher", "loftr"), "pointdsc": ("registration", "pointdsc")}
+    for k, v in weights.items():
+        field, needed = runs[k]
+        if v is not None and getattr(config, field) != needed:
+            raise ValueError(f"weights: got {k}={str(v)!r} with config.{field}="
+                             f"{getattr(config, field)!r}, expected {k}=None (or "
+                             f"config.{field}={needed!r}, which runs them)")
+    setting["weights"] = {k: None if weights.get(k) is None else str(weights[k])
+                          for k in WEIGHT_KEYS}
+    return setting
+
+
 def _gap_frame(pairs) -> str:
     """The rotation frame of a viewpoint-gap pair set: ``"world"``, ``"camera"`` or
     ``"mixed"`` (from the specs evaluated, so a reloaded pair list is described right)."""
@@ -239,9 +275,16 @@ def run(dataset: str = "synthetic", *, root: str | None = None, out: str = "outp
         gap_frame: str = "world", min_visib_fract: float = 0.0,
         loader_kwargs: Mapping | None = None, progress: bool = True,
         verbose: bool = True, infer_fn: Callable | None = None, depth_noise=None,
-        devices=None) -> dict:
-    """Evaluate one depth/matcher setting on a dataset and write every output (see
-    :mod:`singref6d_jax.evaluate`). ``config=None`` means oracle depth + SIFT. The pair
+        devices=None, weights: Mapping | None = None) -> dict:
+    """Evaluate one depth/matcher/registration setting on a dataset and write every output
+    (see :mod:`singref6d_jax.evaluate`). ``config=None`` means oracle depth + SIFT +
+    RANSAC. ``weights``: ``None`` or what to record of the weights the setting was loaded
+    from, ``{"depth", "scaler", "loftr", "pointdsc"}`` (some or all; each the spec as
+    given, e.g. a registry name or a path, or ``None`` where unused), checked against
+    ``config`` before anything runs. The summary's ``setting`` records the matcher, depth,
+    verification, precision and registration (``config.registration``) and, when given,
+    the weights (:func:`_setting`); ``summary.md`` names the registration under its title
+    (:func:`~.report.registration_line`). The pair
     arguments are :func:`~singref6d_jax.evaluate.pairs.open_pairs`'s; ``batch_size``,
     ``seed``, ``infer_fn`` (replaces :func:`~singref6d_jax.pipeline.infer`) and
     ``depth_noise`` (the depth-error model applied to the depth ``infer`` sees) are
@@ -256,10 +299,15 @@ def run(dataset: str = "synthetic", *, root: str | None = None, out: str = "outp
     poor) into ``out/CONDITION/`` and writes ``out/sweep.md`` / ``out/sweep.json``.
     ``verbose`` prints ``summary.md``. Returns the summary document written to
     ``summary.json`` (with ``files``: the paths written; for the sweep, the sweep document
-    with each condition's summary under ``conditions``)."""
+    with the (shared) ``setting`` and each condition's summary under ``conditions``)."""
     from singref6d_jax.data.depth_noise import parse_depth_noise
     from singref6d_jax.pipeline import PipelineConfig
 
+    if config is None:
+        config = PipelineConfig(depth="oracle", matcher="sift")
+    if not isinstance(config, PipelineConfig):
+        raise ValueError(f"config: got {type(config).__name__}, expected a PipelineConfig")
+    setting = _setting(config, weights)       # a contradicting weights record fails here
     presets = (() if preset is None else (preset,) if isinstance(preset, str)
                else tuple(dict.fromkeys(preset)))
     for p in presets:
@@ -273,7 +321,7 @@ def run(dataset: str = "synthetic", *, root: str | None = None, out: str = "outp
               preset=preset, pair_list=pair_list, batch_size=batch_size, hw=hw, angles=angles,
               gap_frame=gap_frame, min_visib_fract=min_visib_fract,
               loader_kwargs=loader_kwargs, progress=progress, verbose=verbose,
-              infer_fn=infer_fn, devices=devices)
+              infer_fn=infer_fn, devices=devices, weights=weights)
     if "depth-noise" in presets:
         if depth_noise is not None:
             raise ValueError(f"depth_noise: got {depth_noise!r} with preset 'depth-noise', "
@@ -286,8 +334,6 @@ def run(dataset: str = "synthetic", *, root: str | None = None, out: str = "outp
 
         mesh = make_mesh(parse_devices(devices))
     writer = mesh is None or _process_index() == 0
-    if config is None:
-        config = PipelineConfig(depth="oracle", matcher="sift")
     pairs = open_pairs(dataset, root=root, n_pairs=n_pairs, seed=seed, pair_list=pair_list,
                        hw=hw, preset=preset, angles=angles, gap_frame=gap_frame,
                        min_visib_fract=min_visib_fract, loader_kwargs=loader_kwargs)
@@ -330,12 +376,7 @@ def run(dataset: str = "synthetic", *, root: str | None = None, out: str = "outp
     doc = {
         "dataset": dataset, "root": None if root is None else os.path.abspath(root),
         "preset": preset, "seed": seed,
-        "depth_noise": None if noise.exact else noise.spec(), "setting": {"matcher": config.matcher,
-                                                    "depth": config.depth,
-                                                    "depth_prior": config.depth_prior,
-                                                    "crop_size": config.crop_size,
-                                                    "verify": config.verify is not None,
-                                                    "precision": _compute_dtypes(config)},
+        "depth_noise": None if noise.exact else noise.spec(), "setting": setting,
         "counts": {**counts, "bop_csv_rows": n_csv},
         "pair_stats": jsonable(pairs.stats), "pair_meta": jsonable(pairs.meta),
         "overall": overall, "by_bin": by_bin,
@@ -400,6 +441,7 @@ def _sweep(dataset: str, out: str, kw: dict) -> dict:
     if writer:
         write_text(files["sweep_md"], md)
     doc = {"dataset": dataset, "preset": kw["preset"], "sweep": "depth-noise",
+           "setting": next(iter(docs.values()))["setting"],
            "conditions": {n: {"depth_noise": d["depth_noise"], "counts": d["counts"],
                               "overall": d["overall"], "summary": d["files"]["summary_json"]}
                           for n, d in docs.items()},

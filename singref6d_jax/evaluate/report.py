@@ -1,6 +1,7 @@
 """Reports: the markdown tables of ``summary.md`` (:func:`summary_table` in the paper's
 layout, :func:`grouped_table`, :func:`failure_table`, :func:`binned_table`,
-:func:`viewpoint_gap_table`, the whole document :func:`summary_markdown`), object names for
+:func:`viewpoint_gap_table`, :func:`registration_line`, the whole document
+:func:`summary_markdown`), object names for
 the tables (:func:`object_names`) and the figures (:func:`plot_recall_curves`,
 :func:`plot_viewpoint_gap`: matplotlib's ``Figure`` API on an Agg canvas, never pyplot).
 
@@ -22,7 +23,8 @@ from singref6d_jax.metrics.pose import ADD_THRESHOLD, recall
 
 __all__ = ["DEPTH_LABELS", "MATCHER_LABELS", "object_names", "summary_table",
            "grouped_table", "rotation_table", "failure_table", "binned_table", "viewpoint_gap_table",
-           "summary_markdown", "sweep_markdown", "GAP_AXIS_PHRASES", "plot_recall_curves", "plot_viewpoint_gap"]
+           "summary_markdown", "sweep_markdown", "registration_line", "GAP_AXIS_PHRASES",
+           "plot_recall_curves", "plot_viewpoint_gap"]
 
 DEPTH_LABELS = {"oracle": "Manual (GT)", "learned": "Ours"}
 MATCHER_LABELS = {"sift": "SIFT", "loftr": "Ours (depth-aware LoFTR)"}
@@ -195,18 +197,56 @@ def viewpoint_gap_table(records: Sequence[Mapping]) -> tuple[dict, str]:
     return doc, "\n".join(lines)
 
 
+# the weights named after the registration in its sentence (PointDSC's are named in it)
+_WEIGHT_NAMES = {"depth": "depth", "scaler": "token scalers", "loftr": "LoFTR"}
+
+
+def registration_line(setting: Mapping) -> str | None:
+    """The sentence under the title of ``summary.md`` / ``sweep.md`` naming the registration
+    a run used and the weights given, from the summary's ``setting`` (``registration``,
+    ``verify`` and, when the run was given them, ``weights``: ``{"depth", "scaler",
+    "loftr", "pointdsc"}``, the specs as given, ``None`` where unused). ``None`` for a
+    setting without ``registration`` (a summary written before it was recorded)."""
+    reg = setting.get("registration")
+    if reg is None:
+        return None
+    verify, w = setting["verify"], setting.get("weights") or {}
+    if reg == "pointdsc":
+        named = f" (weights `{w['pointdsc']}`)" if w.get("pointdsc") is not None else ""
+        line = f"Registration: PointDSC{named}, " + (
+            "its refined pose and best seeds joining RANSAC's hypotheses in the dense "
+            "verification." if verify else "its pose alone (no dense verification).")
+    else:
+        line = "Registration: RANSAC (weighted Procrustes)" + (
+            ", then the dense verification." if verify else ", match-only (no dense "
+            "verification).")
+    given = [f"{_WEIGHT_NAMES[k]} `{v}`" for k, v in w.items()
+             if v is not None and k in _WEIGHT_NAMES]
+    return line + (" Weights: " + ", ".join(given) + "." if given else "")
+
+
+def _titled(title: str, setting: Mapping) -> list[str]:
+    """A markdown document's first lines: ``title``, then the :func:`registration_line` of
+    ``setting`` when it has one."""
+    line = registration_line(setting)
+    return [title, ""] + ([line, ""] if line is not None else [])
+
+
 def sweep_markdown(docs: Mapping[str, Mapping]) -> str:
     """``sweep.md`` of the ``depth-noise`` preset: one row per condition (``{name: summary
     document of run}``): the depth-error model, valid / false-valid / rejected by the dense
-    check, AR, its ceiling and the gap, the rotation-only recalls and median error."""
-    lines = ["# Depth-noise sweep", "",
-             "Each condition corrupts the depth the pose stage sees "
-             "(`singref6d_jax.data.depth_noise`); ceiling = the AR of the ground-truth rotation "
-             "with the translation the corrupted depths imply. Recalls in percent.", "",
-             "| condition | depth noise | pairs | valid | false valid | rejected_by_verification "
-             "| AR | ceiling AR | AR - ceiling | rot. recall @5° / @15° / @30° | median rot. "
-             "error (valid) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    check, AR, its ceiling and the gap, the rotation-only recalls and median error; under
+    the title, the registration of the conditions' (one) ``setting``
+    (:func:`registration_line`)."""
+    first = next(iter(docs.values()), {})
+    lines = _titled("# Depth-noise sweep", first.get("setting", {})) + [
+        "Each condition corrupts the depth the pose stage sees "
+        "(`singref6d_jax.data.depth_noise`); ceiling = the AR of the ground-truth rotation "
+        "with the translation the corrupted depths imply. Recalls in percent.", "",
+        "| condition | depth noise | pairs | valid | false valid | rejected_by_verification "
+        "| AR | ceiling AR | AR - ceiling | rot. recall @5° / @15° / @30° | median rot. "
+        "error (valid) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, d in docs.items():
         s, c = d["overall"], d["counts"]
         ce = s.get("ceiling")
@@ -231,7 +271,8 @@ def summary_markdown(doc: Mapping, viewpoint_gap_md: str | None = None,
     """``summary.md``: the summary document ``doc`` of
     :func:`~singref6d_jax.evaluate.loop.run` (``dataset``, ``preset``, ``seed``,
     ``setting``, ``counts`` with ``bop_csv_rows``, ``overall``, ``by_bin``, ``by_object``,
-    ``object_names``) as markdown: the counts line, :func:`summary_table`,
+    ``object_names``) as markdown: the title, the setting's :func:`registration_line`, the
+    counts line, :func:`summary_table`,
     :func:`failure_table`, the viewpoint-bin and per-object tables, then
     ``viewpoint_gap_md`` (:func:`viewpoint_gap_table`'s markdown) when given, headed by the
     rotation frame of its pairs: ``gap_frame`` ``"world"`` (the paper's set-up),
@@ -241,13 +282,14 @@ def summary_markdown(doc: Mapping, viewpoint_gap_md: str | None = None,
                          f"{tuple(GAP_AXIS_PHRASES)}")
     counts, setting = doc["counts"], doc["setting"]
     preset = doc.get("preset")
-    md = [f"# Evaluation: {doc['dataset']}" + (f" (preset {preset})" if preset else ""), "",
-          f"Pairs attempted {counts['attempted']}, valid {counts['valid']} (false valid: "
-          f"{counts['false_valid']}, rotation error > {FALSE_VALID_DEG:g}°), failed "
-          f"{counts['failed']} (failures count as incorrect); BOP CSV rows (valid only; "
-          f"score = confidence) {counts['bop_csv_rows']}. Seed {doc['seed']}. Recalls in "
-          "percent; ADD = ADD(S)-0.1d.", "",
-          summary_table([(setting["matcher"], setting["depth"], doc["overall"])]), ""]
+    title = f"# Evaluation: {doc['dataset']}" + (f" (preset {preset})" if preset else "")
+    md = _titled(title, setting) + [
+        f"Pairs attempted {counts['attempted']}, valid {counts['valid']} (false valid: "
+        f"{counts['false_valid']}, rotation error > {FALSE_VALID_DEG:g}°), failed "
+        f"{counts['failed']} (failures count as incorrect); BOP CSV rows (valid only; "
+        f"score = confidence) {counts['bop_csv_rows']}. Seed {doc['seed']}. Recalls in "
+        "percent; ADD = ADD(S)-0.1d.", "",
+        summary_table([(setting["matcher"], setting["depth"], doc["overall"])]), ""]
     noise = doc.get("depth_noise")
     if noise:
         md += [f"Depth the pose stage saw: the dataset's depth corrupted by `{noise}` "

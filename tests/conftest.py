@@ -71,6 +71,25 @@ def _torch_one_thread():
     torch.set_num_threads(n)
 
 
+@pytest.fixture
+def conversions(monkeypatch):
+    """The files :func:`singref6d_jax.weights.convert_file` is asked to convert during the
+    test (its first argument, in call order; the real converter still runs): a named
+    checkpoint is converted once into the cache, then read from it (tests/test_weights.py,
+    tests/test_weights_pointdsc.py)."""
+    from singref6d_jax import weights as W
+
+    calls = []
+    real = W.convert_file
+
+    def counting(*a, **k):
+        calls.append(a[0])
+        return real(*a, **k)
+
+    monkeypatch.setattr(W, "convert_file", counting)
+    return calls
+
+
 # test file -> group: files that run the same compiled programs. "pose-256": the default
 # pose stage (dense verification, its local search and pattern search) of one pair on
 # 256 x 256 crops with SIFT's 1024 match slots, the most expensive program of the suite

@@ -112,19 +112,6 @@ def hub(tiny_pth, tmp_path, monkeypatch):
     h.stop()
 
 
-@pytest.fixture
-def conversions(monkeypatch):
-    calls = []
-    real = W.convert_file
-
-    def counting(*a, **k):
-        calls.append(a[0])
-        return real(*a, **k)
-
-    monkeypatch.setattr(W, "convert_file", counting)
-    return calls
-
-
 def _offline(monkeypatch):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     monkeypatch.setattr(hub_constants, "HF_HUB_OFFLINE", True)

@@ -100,19 +100,6 @@ def github(tiny_pkl, tmp_path, monkeypatch):
     gh.stop()
 
 
-@pytest.fixture
-def conversions(monkeypatch):
-    calls = []
-    real = W.convert_file
-
-    def counting(*a, **k):
-        calls.append(a[0])
-        return real(*a, **k)
-
-    monkeypatch.setattr(W, "convert_file", counting)
-    return calls
-
-
 def _local(tmp_path, rel=PKL):
     return tmp_path / "cache" / "downloads" / "raw.githubusercontent.com" / rel
 

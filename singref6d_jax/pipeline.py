@@ -57,13 +57,13 @@ from singref6d_jax import sharding as _sh
 from singref6d_jax import status as st
 from singref6d_jax.pose import RansacConfig
 from singref6d_jax.verify import VerifyConfig, split_thresholds
+from singref6d_jax.registration import REGISTRATIONS
 from singref6d_jax.roi import crop_view, luma, uncrop_points
 
 __all__ = ["PipelineConfig", "infer", "encode_reference", "validate_batch"]
 
 DEPTH_SOURCES = ("learned", "oracle")
 MATCHERS = ("loftr", "sift")
-REGISTRATIONS = ("ransac", "pointdsc")
 # the relative depth error the pose stage models for the learned depth by default (the
 # paper's fine-tuned depth: Abs.Rel. 3.9 % on Toyota-Light, 8.2 % on REAL275)
 LEARNED_DEPTH_ERROR = 0.03

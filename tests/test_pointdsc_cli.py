@@ -19,7 +19,7 @@ from singref6d_jax import evaluate as ev
 from singref6d_jax.data.synthetic import make_pair
 from singref6d_jax.evaluate import cli as ev_cli
 from singref6d_jax.models import pointdsc as P
-from singref6d_jax.pipeline import REGISTRATIONS
+from singref6d_jax.registration import resolve_registration
 from testing.configs import small_pose_stage
 
 TINY = P.PointDSCConfig(num_layers=2, num_channels=16, k=8)
@@ -33,7 +33,6 @@ def tiny_npz(tmp_path_factory):
 
 
 def test_pipeline_from_args_pointdsc(tiny_npz, tmp_path):
-    assert ev_cli.REGISTRATION_CHOICES == REGISTRATIONS
     with pytest.raises(ValueError, match="pointdsc_weights: got None.*--pointdsc-weights"):
         ev.pipeline_from_args("oracle", "sift", registration="pointdsc")
     with pytest.raises(ValueError, match="pointdsc_weights.*does not exist"):
@@ -48,18 +47,25 @@ def test_pipeline_from_args_pointdsc(tiny_npz, tmp_path):
                                         pointdsc_weights=tiny_npz)
     assert (cfg.depth, cfg.matcher, cfg.registration) == ("oracle", "sift", "pointdsc")
     assert cfg.pointdsc == TINY and set(params) == {"pointdsc"}
-    # the CLI's implication rule
-    assert ev_cli.registration_from_args(None, None) == "ransac"
-    assert ev_cli.registration_from_args(None, tiny_npz) == "pointdsc"
+    # the command lines' one rule (pose, demo, evaluate), checked before any weights are read
+    assert resolve_registration(None, None) == "ransac"
+    assert resolve_registration(None, tiny_npz) == "pointdsc"
+    assert resolve_registration("ransac", None) == "ransac"
     with pytest.raises(ValueError, match="--pointdsc-weights.*--registration ransac"):
-        ev_cli.registration_from_args("ransac", tiny_npz)
-    # the singref6d CLI's rule, checked before any weights are read
+        resolve_registration("ransac", tiny_npz)
+    with pytest.raises(ValueError, match="--registration pointdsc: needs --pointdsc-weights"):
+        resolve_registration("pointdsc", None)
+    with pytest.raises(ValueError, match="--registration: got 'icp'"):
+        resolve_registration("icp", None)
     from singref6d_jax.cli.common import _registration
 
     assert _registration(SimpleNamespace(registration=None, pointdsc_weights=tiny_npz)) \
         == "pointdsc"
+    # scripts/evaluate.py applies the same rule: pointdsc without weights fails at parsing,
+    # before any data or weights are touched
     with pytest.raises(ValueError, match="--registration pointdsc: needs --pointdsc-weights"):
-        _registration(SimpleNamespace(registration="pointdsc", pointdsc_weights=None))
+        ev_cli.main(["--registration", "pointdsc", "--out", str(tmp_path / "never")])
+    assert not (tmp_path / "never").exists()
 
 
 def test_pose_command_with_pointdsc(tiny_npz, tmp_path, monkeypatch, capsys):

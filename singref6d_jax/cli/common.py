@@ -131,16 +131,10 @@ def _add_registration_args(p):
 def _registration(args) -> str:
     """``--registration``, or when not given ``pointdsc`` if ``--pointdsc-weights`` is, else
     ``ransac``; ``ValueError`` for ``pointdsc`` without weights or ``ransac`` with them."""
-    reg, w = getattr(args, "registration", None), getattr(args, "pointdsc_weights", None)
-    if reg is None:
-        return "pointdsc" if w is not None else "ransac"
-    if reg == "pointdsc" and w is None:
-        raise ValueError("--registration pointdsc: needs --pointdsc-weights (a converted .npz, "
-                         "an official model_best.pkl or a name such as pointdsc-3dmatch)")
-    if reg != "pointdsc" and w is not None:
-        raise ValueError(f"--pointdsc-weights: given with --registration {reg}, expected "
-                         "--registration pointdsc (or no --pointdsc-weights)")
-    return reg
+    from singref6d_jax.registration import resolve_registration
+
+    return resolve_registration(getattr(args, "registration", None),
+                                getattr(args, "pointdsc_weights", None))
 
 
 def _pipeline(args):

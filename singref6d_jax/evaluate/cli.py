@@ -13,12 +13,9 @@ from typing import Callable
 from singref6d_jax.evaluate.loop import SWEEP_PRESETS, run
 from singref6d_jax.evaluate.pairs import DATASETS, PRESETS
 from singref6d_jax.devices import add_device_args, setup_devices
+from singref6d_jax.registration import REGISTRATIONS, resolve_registration
 
-__all__ = ["add_eval_args", "pipeline_from_args", "registration_from_args", "main"]
-
-# --registration's choices (singref6d_jax.pipeline.REGISTRATIONS, without importing JAX
-# for --help)
-REGISTRATION_CHOICES = ("ransac", "pointdsc")
+__all__ = ["add_eval_args", "pipeline_from_args", "main"]
 
 
 # the weight arguments resolved to a converted .npz, and the weights kind of each
@@ -120,7 +117,7 @@ def add_eval_args(p):
     p.add_argument("--scaler-ckpt", default=None, help="token-scaler checkpoint directory")
     p.add_argument("--loftr-weights", default=None,
                    help="LoFTR weights: converted .npz, official file, registry name (weights list)")
-    p.add_argument("--registration", default=None, choices=REGISTRATION_CHOICES,
+    p.add_argument("--registration", default=None, choices=REGISTRATIONS,
                    help="the robust registration of the matches: ransac (our weighted-"
                    "Procrustes RANSAC) or pointdsc (the paper's learned PointDSC, needs "
                    "--pointdsc-weights; with the dense verification its pose and seeds join "
@@ -190,8 +187,8 @@ def main(argv=None) -> dict:
 
     args = add_eval_args(argparse.ArgumentParser(
         description="SingRef6D-JAX evaluation (BOP metrics)")).parse_args(argv)
+    registration = resolve_registration(args.registration, args.pointdsc_weights)
     devices = setup_devices(args)
-    registration = registration_from_args(args.registration, args.pointdsc_weights)
     config, params = pipeline_from_args(args.depth, args.matcher,
                                         depth_weights=args.depth_weights,
                                         scaler_ckpt=args.scaler_ckpt,
@@ -233,15 +230,3 @@ def main(argv=None) -> dict:
                min_visib_fract=args.min_visib_fract, loader_kwargs=lk,
                progress=not args.no_progress, depth_noise=args.depth_noise, devices=devices,
                weights=weights)
-
-
-def registration_from_args(registration: str | None, pointdsc_weights) -> str:
-    """The registration of ``--registration`` / ``--pointdsc-weights``: the option's value,
-    or when it is not given ``"pointdsc"`` if PointDSC weights are, else ``"ransac"``.
-    ``--registration ransac`` with ``--pointdsc-weights`` is an error."""
-    if registration is None:
-        return "pointdsc" if pointdsc_weights is not None else "ransac"
-    if registration != "pointdsc" and pointdsc_weights is not None:
-        raise ValueError(f"--pointdsc-weights: given with --registration {registration}, "
-                         "expected --registration pointdsc (or no --pointdsc-weights)")
-    return registration

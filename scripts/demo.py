@@ -10,4 +10,10 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+
+    try:
+        main()
+    except (ValueError, FileNotFoundError) as e:     # bad input: its message, exit 2
+        print(f"demo.py: error: {e}", file=sys.stderr)
+        sys.exit(2)

@@ -7,4 +7,10 @@ See :mod:`singref6d_jax.evaluate` for the datasets, the outputs and the viewpoin
 from singref6d_jax.evaluate import main
 
 if __name__ == "__main__":
-    main()
+    import sys
+
+    try:
+        main()
+    except (ValueError, FileNotFoundError) as e:     # bad input: its message, exit 2
+        print(f"evaluate.py: error: {e}", file=sys.stderr)
+        sys.exit(2)

@@ -214,3 +214,21 @@ def test_demo_with_pointdsc_weights(tmp_path, pipeline_infer):
     assert saved["rotation_error_deg"] < 10.0 and saved["translation_error_m"] < 0.02
     assert np.all(np.isfinite(np.asarray(saved["T_query_est"])))
     assert len(figs) == 1 and (out / "demo.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_demo_script_reports_bad_options_without_a_traceback(tmp_path, monkeypatch, capsys):
+    """``scripts/demo.py`` run as a program: weights with ``--registration ransac`` exit 2
+    with the message on stderr (as ``singref6d demo`` does); nothing is rendered."""
+    import sys
+
+    script = ROOT / "scripts" / "demo.py"
+    out = tmp_path / "demo"
+    monkeypatch.setattr(sys, "argv", [str(script), "--registration", "ransac",
+                                      "--pointdsc-weights", str(POINTDSC), "--out", str(out)])
+    with pytest.raises(SystemExit) as e:
+        runpy.run_path(str(script), run_name="__main__")
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("demo.py: error: --pointdsc-weights: given with --registration "
+                          "ransac") and "Traceback" not in err
+    assert not out.exists()

@@ -219,15 +219,11 @@ def test_demo_with_pointdsc_weights(tmp_path, pipeline_infer):
 def test_demo_script_reports_bad_options_without_a_traceback(tmp_path, monkeypatch, capsys):
     """``scripts/demo.py`` run as a program: weights with ``--registration ransac`` exit 2
     with the message on stderr (as ``singref6d demo`` does); nothing is rendered."""
-    import sys
+    from testing.scripts import run_as_program
 
-    script = ROOT / "scripts" / "demo.py"
     out = tmp_path / "demo"
-    monkeypatch.setattr(sys, "argv", [str(script), "--registration", "ransac",
-                                      "--pointdsc-weights", str(POINTDSC), "--out", str(out)])
-    with pytest.raises(SystemExit) as e:
-        runpy.run_path(str(script), run_name="__main__")
-    assert e.value.code == 2
+    assert run_as_program("demo.py", ["--registration", "ransac", "--pointdsc-weights",
+                                      POINTDSC, "--out", out], monkeypatch) == 2
     err = capsys.readouterr().err
     assert err.startswith("demo.py: error: --pointdsc-weights: given with --registration "
                           "ransac") and "Traceback" not in err

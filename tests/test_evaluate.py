@@ -812,17 +812,11 @@ def test_depth_noise_reaches_infer_only_and_ceiling_is_recorded(tmp_path, pipeli
 def test_script_reports_bad_options_without_a_traceback(tmp_path, monkeypatch, capsys):
     """``scripts/evaluate.py`` run as a program: a contradictory option set exits 2 with the
     message on stderr (as ``singref6d`` does), before anything is written."""
-    import runpy
-    import sys
-    from pathlib import Path
+    from testing.scripts import run_as_program
 
-    script = Path(__file__).resolve().parents[1] / "scripts" / "evaluate.py"
     out = tmp_path / "never"
-    monkeypatch.setattr(sys, "argv", [str(script), "--registration", "pointdsc", "--out",
-                                      str(out)])
-    with pytest.raises(SystemExit) as e:
-        runpy.run_path(str(script), run_name="__main__")
-    assert e.value.code == 2
+    assert run_as_program("evaluate.py", ["--registration", "pointdsc", "--out", out],
+                          monkeypatch) == 2
     err = capsys.readouterr().err
     assert err.startswith("evaluate.py: error: --registration pointdsc: needs "
                           "--pointdsc-weights") and "Traceback" not in err

@@ -37,7 +37,7 @@ def add_demo_args(p):
     """Register the demo's command-line options on an ``argparse`` parser (the
     registration options are ``singref6d pose``'s: ``--registration {ransac,pointdsc}``,
     ``--pointdsc-weights``)."""
-    from singref6d_jax.cli.common import _add_registration_args
+    from singref6d_jax.registration import add_registration_args
 
     p.add_argument("--out", default="outputs/demo", help="output folder (result.json, demo.png)")
     p.add_argument("--object", default="box", choices=OBJECT_KINDS,
@@ -56,19 +56,19 @@ def add_demo_args(p):
     p.add_argument("--scaler-ckpt", default=None, help="trained token scalers (scaler.npz)")
     p.add_argument("--loftr-weights", default=None,
                    help="LoFTR weights (converted .npz, official file or registry name): use depth-aware LoFTR instead of SIFT")
-    _add_registration_args(p)
+    add_registration_args(p)
     return p
 
 
 def run_demo_args(args) -> dict:
     """:func:`run_demo` from parsed :func:`add_demo_args` options. ``--registration`` /
     ``--pointdsc-weights`` follow ``singref6d pose``'s rule
-    (:func:`singref6d_jax.cli.common._registration`: the weights imply pointdsc;
+    (:func:`singref6d_jax.registration.registration_from_args`: the weights imply pointdsc;
     ``ValueError`` for pointdsc without weights or ransac with them), checked before
     anything is rendered or loaded."""
-    from singref6d_jax.cli.common import _registration
+    from singref6d_jax.registration import registration_from_args
 
-    _registration(args)
+    registration_from_args(args)
     return run_demo(args.out, args.object, args.axis, args.angle, args.seed, tuple(args.size),
                     args.hypotheses, args.threshold, depth_weights=args.depth_weights,
                     scaler_ckpt=args.scaler_ckpt, loftr_weights=args.loftr_weights,

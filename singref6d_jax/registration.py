@@ -9,7 +9,8 @@ command line can check its options before it loads anything.
 
 from __future__ import annotations
 
-__all__ = ["REGISTRATIONS", "resolve_registration"]
+__all__ = ["REGISTRATIONS", "resolve_registration", "add_registration_args",
+           "registration_from_args"]
 
 # the robust registration of the matches: our weighted-Procrustes RANSAC, or the paper's
 # learned PointDSC (singref6d_jax.models.pointdsc)
@@ -36,3 +37,27 @@ def resolve_registration(registration: str | None, pointdsc_weights) -> str:
         raise ValueError(f"--pointdsc-weights: given with --registration {registration}, "
                          "expected --registration pointdsc (or no --pointdsc-weights)")
     return registration
+
+
+def add_registration_args(p):
+    """``--registration {ransac,pointdsc}`` and ``--pointdsc-weights WEIGHTS`` on the
+    ``argparse`` parser ``p`` (``singref6d pose``, ``singref6d demo`` / ``scripts/demo.py``);
+    :func:`registration_from_args` reads them."""
+    p.add_argument("--registration", default=None, choices=("ransac", "pointdsc"),
+                   help="robust registration of the matches: ransac (weighted-Procrustes "
+                        "RANSAC) or pointdsc (the paper's learned PointDSC, needs "
+                        "--pointdsc-weights; its refined pose and best seeds join "
+                        "RANSAC's hypotheses in the dense verification); default: "
+                        "pointdsc when --pointdsc-weights is given, else ransac")
+    p.add_argument("--pointdsc-weights", default=None, metavar="WEIGHTS",
+                   help="PointDSC weights: a converted or trained .npz, an official "
+                        "model_best.pkl (its config.json beside it) or a name from "
+                        "'singref6d weights list' (pointdsc-3dmatch, pointdsc-kitti); "
+                        "implies --registration pointdsc")
+
+
+def registration_from_args(args) -> str:
+    """:func:`resolve_registration` of parsed options (``args.registration`` /
+    ``args.pointdsc_weights``; a missing attribute counts as not given)."""
+    return resolve_registration(getattr(args, "registration", None),
+                                getattr(args, "pointdsc_weights", None))

@@ -11,6 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
+from singref6d_jax.registration import add_registration_args as _add_registration_args
+from singref6d_jax.registration import registration_from_args as _registration
+
 __all__ = ["read_rgb", "read_mask", "read_depth"]
 
 
@@ -110,31 +113,6 @@ def _add_weight_args(p, depth_scale: bool = True, registration: bool = True):
                        help="metres per unit of 16-bit depth PNGs (default: a BOP camera's "
                             "depth_scale / 1000, else 0.001 = millimetres); .npy depth is "
                             "metres")
-
-
-def _add_registration_args(p):
-    """``--registration {ransac,pointdsc}`` and ``--pointdsc-weights WEIGHTS`` on the
-    parser ``p`` (``pose``, ``demo``); :func:`_registration` reads them."""
-    p.add_argument("--registration", default=None, choices=("ransac", "pointdsc"),
-                   help="robust registration of the matches: ransac (weighted-Procrustes "
-                        "RANSAC) or pointdsc (the paper's learned PointDSC, needs "
-                        "--pointdsc-weights; its refined pose and best seeds join "
-                        "RANSAC's hypotheses in the dense verification); default: "
-                        "pointdsc when --pointdsc-weights is given, else ransac")
-    p.add_argument("--pointdsc-weights", default=None, metavar="WEIGHTS",
-                   help="PointDSC weights: a converted or trained .npz, an official "
-                        "model_best.pkl (its config.json beside it) or a name from "
-                        "'singref6d weights list' (pointdsc-3dmatch, pointdsc-kitti); "
-                        "implies --registration pointdsc")
-
-
-def _registration(args) -> str:
-    """``--registration``, or when not given ``pointdsc`` if ``--pointdsc-weights`` is, else
-    ``ransac``; ``ValueError`` for ``pointdsc`` without weights or ``ransac`` with them."""
-    from singref6d_jax.registration import resolve_registration
-
-    return resolve_registration(getattr(args, "registration", None),
-                                getattr(args, "pointdsc_weights", None))
 
 
 def _pipeline(args):

@@ -88,7 +88,8 @@ class PipelineConfig:
     loftr: ``LoFTRConfig`` of the matcher.
     depth_error: the relative error of both views' depth that the pose stage models
       (a fraction of the depth; :func:`singref6d_jax.correspondence.pose_from_matches`):
-      inlier threshold and dense-check tolerance grow with it, and a valid pose is refined
+      inlier threshold and dense-check tolerance grow with it, a match-supported pose passes
+      the dense check from ``VerifyConfig.depth_error_min_score``, and a valid pose is refined
       as a bounded similarity (relative scale, returned as ``scale_q2r``) with the matches'
       reprojection and epipolar residuals beside the 3-D ones. ``None`` (default): 0 for
       ``depth="oracle"`` (exact depth: none of it runs) and :data:`LEARNED_DEPTH_ERROR` (0.03) for

@@ -156,6 +156,14 @@ class VerifyConfig:
       ``sqrt(tol² + (depth_error_gain * e * z)²)`` with ``z`` the mean depth of the query's
       object points (:func:`singref6d_jax.pose.depth_aware_threshold`): two predicted depth
       maps of the same surface disagree by about their error times the distance.
+    depth_error_min_score: with a stated depth error (``e > 0``) this replaces ``min_score``
+      (``None``: ``min_score`` there too). It decides the poses with match support: those
+      without it need ``strong_score``, the visible-point test or the climbed poses' fresh
+      sample, all stricter. Predicted depth bends and rescales each view's surface, so the
+      dense score of a right pose falls (the per-view scale error alone moves the two
+      surfaces apart by about ``2 e z``): on the viewpoint-gap preset with ASIFT matches and
+      typical error, right poses with 20-260 matches scored below 0.12 and were rejected
+      (``benchmarks/RESULTS.md``, "ASIFT").
 
     The defaults of ``min_score``, ``strong_score`` and the local search were chosen on the
     viewpoint-gap preset (``benchmarks/RESULTS.md``, issue #13) as the largest AR at large
@@ -206,6 +214,7 @@ class VerifyConfig:
     climb_score: float = 0.18
     climb_visible: float = 0.35
     depth_error_gain: float = 0.5
+    depth_error_min_score: Optional[float] = 0.08
 
     def __post_init__(self):
         if self.num_points < 8:
@@ -252,6 +261,9 @@ class VerifyConfig:
         if not 0.0 <= self.climb_visible <= 1.0:
             raise ValueError(f"climb_visible: got {self.climb_visible}, expected a value in "
                              "[0, 1]")
+        if self.depth_error_min_score is not None and not 0.0 <= self.depth_error_min_score <= 1.0:
+            raise ValueError(f"depth_error_min_score: got {self.depth_error_min_score}, expected a "
+                             "value in [0, 1] or None (min_score under depth error too)")
         if not self.depth_error_gain >= 0:
             raise ValueError(f"depth_error_gain: got {self.depth_error_gain}, expected >= 0")
         if self.check_points < 8:
@@ -270,7 +282,7 @@ class VerifyConfig:
 # the acceptance thresholds: compared with scores only, so a compiled pose stage can take
 # them as values (``split_thresholds``) and serve every setting of them
 THRESHOLDS = ("min_score", "strong_score", "visible_score", "min_visible", "climb_score",
-              "climb_visible")
+              "climb_visible", "depth_error_min_score")
 
 
 def split_thresholds(cfg: VerifyConfig) -> tuple:
@@ -580,9 +592,10 @@ def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig,
         if unknown:
             raise ValueError(f"thresholds: got {sorted(unknown)}, expected names among "
                              f"{THRESHOLDS}")
-        if (cfg.visible_score is None) != ("visible_score" not in thresholds):
-            raise ValueError("thresholds: 'visible_score' must be given exactly when "
-                             "cfg.visible_score is not None (split_thresholds(cfg) does this)")
+        for opt in ("visible_score", "depth_error_min_score"):
+            if (getattr(cfg, opt) is None) != (opt not in thresholds):
+                raise ValueError(f"thresholds: {opt!r} must be given exactly when "
+                                 f"cfg.{opt} is not None (split_thresholds(cfg) does this)")
         th.update(thresholds)
     kq, kr = jax.random.split(key)
     q, r = _side(kq, view_q, cfg), _side(kr, view_r, cfg)
@@ -593,10 +606,14 @@ def make_verifier(key, view_q: View, view_r: View, cfg: VerifyConfig,
                                     _centroid(q.pts, q.ok)[2])
     enough = _enough(q, r)
 
+    floor = th["min_score"]
+    if depth_error and cfg.depth_error_min_score is not None:
+        floor = th["depth_error_min_score"]
+
     def score(T, inlier_fraction):
         c, vis, vmin = _score(T, q, r, tol, cfg)
         c = jnp.where(enough, jnp.clip(c, 0.0, 1.0), 0.0)
-        accept = c >= th["min_score"]
+        accept = c >= floor
         strong = c >= th["strong_score"]
         if cfg.visible_score is not None:
             strong = strong | (enough & (vis >= th["visible_score"])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-__all__ = ["rigid_problem", "pair_batch", "angle_deg"]
+__all__ = ["rigid_problem", "pair_batch", "angle_deg", "match_reprojection_error"]
 
 
 def rigid_problem(seed: int, n: int = 2000, outlier_frac: float = 0.5, noise: float = 0.002):
@@ -58,3 +58,17 @@ def angle_deg(A, B):
     w = np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0],
                   M[..., 1, 0] - M[..., 0, 1]], -1)
     return np.rad2deg(np.arctan2(np.linalg.norm(w, axis=-1), np.trace(M, 0, -2, -1) - 1.0))
+
+
+def match_reprojection_error(pair, k0, k1):
+    """Pixels between each matched reference keypoint ``k1 [n, 2]`` and where the ground
+    truth puts its query keypoint ``k0 [n, 2]``: back-projected with the query's exact depth,
+    moved by ``pair.T_q2r`` and projected with the (shared) intrinsics. ``pair``: a
+    :func:`singref6d_jax.data.synthetic.make_pair` scene."""
+    q = pair.query
+    z = q.depth[np.round(k0[:, 1]).astype(int), np.round(k0[:, 0]).astype(int)]
+    K = q.K.astype(np.float64)
+    p = np.stack([(k0[:, 0] - K[0, 2]) / K[0, 0] * z, (k0[:, 1] - K[1, 2]) / K[1, 1] * z, z], -1)
+    pr = p @ pair.T_q2r[:3, :3].T + pair.T_q2r[:3, 3]
+    uv = pr[:, :2] / pr[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    return np.linalg.norm(uv - k1, axis=-1)

@@ -467,6 +467,11 @@ def test_pose_flag_errors(tmp_path, monkeypatch, capsys):
         (["--ref-pose", f["ref_pose"], "--obj-id", "3", "--models-info",
           str(_write(tmp_path, "mi.json", {"1": {"diameter": 10}}))],
          r"--models-info .*mi\.json: --obj-id 3: not there"),
+        (["--ref-pose", f["ref_pose"], "--obj-id", "3", "--sift-affine-tilt", "-1"],
+         r"--sift-affine-tilt: got -1, expected 0 \(plain SIFT\) or >= 1"),
+        (["--ref-pose", f["ref_pose"], "--obj-id", "3", "--sift-affine-tilt", "4",
+          "--loftr-weights", "loftr-outdoor"],
+         r"--sift-affine-tilt: got 4 with --loftr-weights, expected it only with SIFT"),
     ]
     for extra, msg in cases:
         assert cli.main(base + extra) == 2
@@ -499,3 +504,16 @@ def test_weight_path_errors_through_the_cli(tmp_path, monkeypatch, capsys):
         assert cli.main(["depth", str(img), *extra]) == 2
         err = capsys.readouterr().err
         assert msg in err and ".pth.npz" not in err and "dav2.npz" not in err, err
+
+
+def test_pose_pipeline_takes_the_sift_affine_tilt():
+    from singref6d_jax.cli.common import _pipeline
+
+    args = SimpleNamespace(depth_weights=None, scaler_ckpt=None, loftr_weights=None,
+                           pointdsc_weights=None, registration=None, depth_prior=False,
+                           precision="float32", depth_error=None, sift_affine_tilt=4)
+    params, config = _pipeline(args)
+    assert config.matcher == "sift" and config.sift.affine_tilt == 4
+    assert config.sift.num_slots == pipeline.PipelineConfig(depth="oracle", matcher="sift").sift.num_slots
+    args.sift_affine_tilt = None
+    assert _pipeline(args)[1].sift.affine_tilt == 0

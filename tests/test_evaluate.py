@@ -471,7 +471,8 @@ def test_command_line(tmp_path, pipeline_infer, monkeypatch, capsys):
     assert doc["counts"]["attempted"] == 2 and doc["seed"] == 5
     assert doc["setting"] == {"matcher": "sift", "depth": "oracle", "depth_prior": False,
                               "crop_size": 256, "verify": True, "precision": {},
-                              "registration": "ransac", "weights": NO_WEIGHTS}
+                              "registration": "ransac", "sift_affine_tilt": 0,
+                              "weights": NO_WEIGHTS}
     assert json.loads((tmp_path / "cli" / "summary.json").read_text())["setting"] == \
         doc["setting"]
     assert (tmp_path / "cli" / "summary.md").read_text().startswith(
@@ -485,6 +486,22 @@ def test_command_line(tmp_path, pipeline_infer, monkeypatch, capsys):
     assert "Registration: RANSAC (weighted Procrustes), match-only (no dense verification)." \
         in (tmp_path / "cli_nv" / "summary.md").read_text()
     assert (tmp_path / "cli" / "singref6d-sift-oracle_synthetic-test.csv").exists()
+    # ASIFT: recorded in the setting and in the BOP method name; the same pairs, more matches
+    af = ev.main(["--dataset", "synthetic", "--pairs", "2", "--seed", "5", "--size",
+                  str(HW[0]), str(HW[1]), "--batch-size", str(BATCH), "--out",
+                  str(tmp_path / "cli_af"), "--no-progress", "--no-verify",
+                  "--sift-affine-tilt", "4"])
+    assert af["setting"]["sift_affine_tilt"] == 4 and off["setting"]["sift_affine_tilt"] == 0
+    assert (tmp_path / "cli_af" / "singref6d-asift-oracle_synthetic-test.csv").exists()
+    n_af = [json.loads(l)["num_matches"] for l in
+            (tmp_path / "cli_af" / "per_pair.jsonl").read_text().splitlines()]
+    n_off = [json.loads(l)["num_matches"] for l in
+             (tmp_path / "cli_nv" / "per_pair.jsonl").read_text().splitlines()]
+    assert sum(n_af) > sum(n_off), (n_af, n_off)
+    with pytest.raises(ValueError, match="--sift-affine-tilt.*--matcher loftr"):
+        ev.main(["--matcher", "loftr", "--sift-affine-tilt", "4", "--out", str(tmp_path / "z")])
+    with pytest.raises(ValueError, match="affine_tilt: got -1"):
+        ev.main(["--sift-affine-tilt", "-1", "--out", str(tmp_path / "z")])
     with pytest.raises(ValueError, match="--sensor.*only for dataset 'bop'"):
         ev.main(["--sensor", "photoneo", "--out", str(tmp_path / "y")])
     with pytest.raises(ValueError, match="loftr_weights"):
@@ -790,7 +807,7 @@ def test_depth_noise_reaches_infer_only_and_ceiling_is_recorded(tmp_path, pipeli
     assert md.startswith("# Depth-noise sweep\n\n" + line + "\n\n")
     setting = {"matcher": "sift", "depth": "oracle", "depth_prior": False, "crop_size": 256,
                "verify": True, "precision": {}, "registration": "ransac",
-               "weights": NO_WEIGHTS}
+               "sift_affine_tilt": 0, "weights": NO_WEIGHTS}
     assert doc["setting"] == setting
     assert json.loads((tmp_path / "sweep" / "sweep.json").read_text())["setting"] == setting
     for name in DEPTH_NOISE_CONDITIONS:

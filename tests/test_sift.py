@@ -4,6 +4,7 @@ import pytest
 from singref6d_jax.data.synthetic import make_pair
 from singref6d_jax.matching import matches_in_masks
 from singref6d_jax.matching.sift import SiftConfig, sift_match, sift_match_batch
+from testing.problems import match_reprojection_error
 
 
 @pytest.fixture(scope="module")
@@ -24,15 +25,40 @@ def test_sift_matches_inside_masks_and_geometrically_right(pair):
     assert np.all(np.diff(np.asarray(m.score)[v]) <= 0)            # sorted by score
     k0, k1 = np.asarray(m.kpts0)[v], np.asarray(m.kpts1)[v]
     assert _mask_at(pair.query.mask, k0).all() and _mask_at(pair.ref.mask, k1).all()
-    # ground truth: project the query point (exact depth) into the reference
-    q = pair.query
-    z = q.depth[np.round(k0[:, 1]).astype(int), np.round(k0[:, 0]).astype(int)]
-    K = q.K.astype(np.float64)
-    p = np.stack([(k0[:, 0] - K[0, 2]) / K[0, 0] * z, (k0[:, 1] - K[1, 2]) / K[1, 1] * z, z], -1)
-    pr = p @ pair.T_q2r[:3, :3].T + pair.T_q2r[:3, 3]
-    uv = pr[:, :2] / pr[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-    err = np.linalg.norm(uv - k1, axis=-1)
+    err = match_reprojection_error(pair, k0, k1)
     assert np.median(err) < 2.0 and (err < 4).mean() > 0.8
+
+
+def test_affine_simulation_matches_a_wide_viewpoint_gap():
+    # a 75 degree gap: plain SIFT finds few right matches, ASIFT's simulated tilts many
+    pair = make_pair("box", axis="x", angle_deg=75, hw=(240, 320), distance=0.3)
+    right = {}
+    for tilt in (0, 4):
+        m = sift_match(pair.query.rgb, pair.ref.rgb, pair.query.mask, pair.ref.mask,
+                       SiftConfig(num_slots=1024, affine_tilt=tilt))
+        v = np.asarray(m.valid)
+        k0, k1 = np.asarray(m.kpts0)[v], np.asarray(m.kpts1)[v]
+        assert _mask_at(pair.query.mask, k0).all() and _mask_at(pair.ref.mask, k1).all()
+        right[tilt] = int((match_reprojection_error(pair, k0, k1) < 3).sum())
+        if tilt:
+            # one match per query pixel and per reference pixel: duplicates merged
+            for k in (k0, k1):
+                assert len(np.unique(np.round(k).astype(int), axis=0)) == len(k)
+            assert np.all(np.diff(np.asarray(m.score)[v]) <= 0)
+    assert right[4] >= 15 and right[4] >= 3 * max(right[0], 1), right
+
+
+def test_merge_duplicates_keeps_the_best_score_per_pixel():
+    from singref6d_jax.matching.sift import _merge_duplicates
+
+    k0 = np.array([[10.2, 5.0], [10.0, 5.1], [30.0, 7.0], [50.0, 9.0]], np.float32)
+    k1 = np.array([[1.0, 1.0], [2.0, 2.0], [2.1, 1.9], [80.0, 8.0]], np.float32)
+    sc = np.array([0.2, 0.5, 0.4, 0.1], np.float32)
+    a, b, s = _merge_duplicates(k0, k1, sc)
+    # slot 0 loses its query pixel to slot 1 (0.5 > 0.2); slot 2 its reference pixel to slot 1
+    np.testing.assert_array_equal(s, sc[[1, 3]])
+    np.testing.assert_array_equal(a, k0[[1, 3]])
+    np.testing.assert_array_equal(b, k1[[1, 3]])
 
 
 def test_sift_empty_mask_and_batch(pair):
@@ -56,6 +82,9 @@ def test_matches_in_masks_filters(pair):
 
 
 def test_bad_input(pair):
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ValueError, match="affine_tilt"):
+            SiftConfig(affine_tilt=bad)
     with pytest.raises(ValueError, match="image0"):
         sift_match(pair.query.rgb.astype(np.float32), pair.ref.rgb)
     with pytest.raises(ValueError, match="mask1"):

@@ -479,7 +479,7 @@ def test_thresholds_as_values_give_the_results_of_thresholds_in_the_program(pair
                        strong_score=0.3, min_visible=0.4)
     program, th = split_thresholds(cfg)
     assert set(th) == {"min_score", "strong_score", "visible_score", "min_visible",
-                       "climb_score", "climb_visible"}
+                       "climb_score", "climb_visible", "depth_error_min_score"}
     assert all(v.dtype == np.float32 for v in th.values()) and th["min_score"] == np.float32(0.2)
     constants = jax.jit(lambda vq, vr, Ts: make_verifier(key, vq, vr, cfg).score(
         Ts, jnp.zeros(Ts.shape[0])))(vq, vr, Ts)
@@ -495,6 +495,31 @@ def test_thresholds_as_values_give_the_results_of_thresholds_in_the_program(pair
         make_verifier(key, vq, vr, program, {**th, "min_scor": np.float32(0.1)})
     with pytest.raises(ValueError, match="'visible_score' must be given exactly when"):
         make_verifier(key, vq, vr, off, th)
+
+
+def test_depth_error_min_score_replaces_min_score_only_under_a_stated_depth_error(pair):
+    """With ``depth_error > 0`` the acceptance floor is ``depth_error_min_score`` (None: still
+    ``min_score``); exact depth keeps ``min_score``. The confidences themselves are those of
+    the same tolerance either way."""
+    vq, vr = _views(pair)
+    Ts = jnp.asarray(_wrong_hypotheses(pair), jnp.float32)
+    key = jax.random.PRNGKey(0)
+    cfg = VerifyConfig(geometric=0, perturb_top=0, climb_rounds=0, min_score=1.0,
+                       depth_error_min_score=0.0)
+
+    def run(cfg, e):
+        v = make_verifier(key, vq, vr, cfg, depth_error=e)
+        return [np.asarray(a) for a in v.score(Ts, jnp.zeros(Ts.shape[0]))]
+
+    _, conf, acc, _ = run(cfg, 0.03)
+    assert acc.all() and (conf > 0).any()              # floor 0: every pose passes
+    _, conf0, acc0, _ = run(cfg, 0.0)
+    assert not acc0.any()                              # exact depth: min_score 1.0
+    _, conf_n, acc_n, _ = run(dataclasses.replace(cfg, depth_error_min_score=None), 0.03)
+    assert not acc_n.any()
+    np.testing.assert_array_equal(conf_n, conf)
+    with pytest.raises(ValueError, match="depth_error_min_score"):
+        VerifyConfig(depth_error_min_score=1.5)
 
 
 def test_nearest_neighbours_equal_a_float64_brute_force():

@@ -5,6 +5,7 @@ and a parser's subcommands."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 from pathlib import Path
@@ -126,6 +127,9 @@ def _pipeline(args):
     config = config.replace(precision=args.precision)
     if getattr(args, "depth_error", None) is not None:
         config = config.replace(depth_error=args.depth_error)
+    tilt = getattr(args, "sift_affine_tilt", None)
+    if tilt is not None and config.matcher == "sift":     # pose.run: not with LoFTR
+        config = config.replace(sift=dataclasses.replace(config.sift, affine_tilt=tilt))
     return params, config
 
 

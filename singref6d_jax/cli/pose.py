@@ -113,6 +113,11 @@ def add_parser(sub) -> argparse.ArgumentParser:
                        "on one of them; the poses are those of a one-device run (default: "
                        "one pair at a time on JAX's default device)")
     _add_weight_args(p)
+    p.add_argument("--sift-affine-tilt", type=int, default=None, metavar="T",
+                   help="SIFT matching (no --loftr-weights): 0 = plain SIFT (default), T >= 1 "
+                        "= ASIFT, SIFT also on views with simulated tilts up to T (4: many "
+                        "more matches beyond a 45-degree viewpoint gap, at about 30x the "
+                        "matching time)")
     return p
 
 
@@ -139,6 +144,11 @@ def run(args, enable_cache=_enable_compilation_cache, load_pipeline=_pipeline) -
                              + " (or give --list FILE)")
         items = [flags]
     _check_pair_files(items)                  # fail before loading any weights
+    tilt = args.sift_affine_tilt
+    if tilt is not None and (tilt < 0 or args.loftr_weights is not None):
+        raise ValueError(f"--sift-affine-tilt: got {tilt}" + (
+            " with --loftr-weights, expected it only with SIFT matching" if tilt >= 0 else
+            ", expected 0 (plain SIFT) or >= 1 (ASIFT's largest simulated tilt)"))
     _registration(args)                       # --registration pointdsc needs its weights
     if args.models_info:
         read_models_info_box(args.models_info, _ids(items[0])["obj_id"])

@@ -7,6 +7,7 @@ setting, weights loaded only when the setting needs them) and :func:`main` (pars
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from typing import Callable
 
@@ -112,6 +113,11 @@ def add_eval_args(p):
     p.add_argument("--seed", type=int, default=0, help="pair sampling and RANSAC seed")
     p.add_argument("--depth", default="oracle", choices=("oracle", "learned"))
     p.add_argument("--matcher", default="sift", choices=("sift", "loftr"))
+    p.add_argument("--sift-affine-tilt", type=int, default=None, metavar="T",
+                   help="SIFT matcher: 0 = plain SIFT (the paper's SIFT baseline; the "
+                   "default), T >= 1 = ASIFT, SIFT also on views with simulated tilts up to "
+                   "T (4: many more matches beyond a 45-degree viewpoint gap, at about 30x "
+                   "the matching time)")
     p.add_argument("--depth-weights", default=None,
                    help="DAv2 weights: converted .npz, official file, registry name (weights list)")
     p.add_argument("--scaler-ckpt", default=None, help="token-scaler checkpoint directory")
@@ -188,6 +194,9 @@ def main(argv=None) -> dict:
     args = add_eval_args(argparse.ArgumentParser(
         description="SingRef6D-JAX evaluation (BOP metrics)")).parse_args(argv)
     registration = resolve_registration(args.registration, args.pointdsc_weights)
+    if args.sift_affine_tilt is not None and args.matcher != "sift":
+        raise ValueError(f"--sift-affine-tilt: got {args.sift_affine_tilt} with --matcher "
+                         f"{args.matcher}, expected it only with --matcher sift")
     devices = setup_devices(args)
     config, params = pipeline_from_args(args.depth, args.matcher,
                                         depth_weights=args.depth_weights,
@@ -200,6 +209,9 @@ def main(argv=None) -> dict:
         config = config.replace(verify=None)
     if args.depth_error is not None:
         config = config.replace(depth_error=args.depth_error)
+    if args.sift_affine_tilt is not None:
+        config = config.replace(sift=dataclasses.replace(config.sift,
+                                                         affine_tilt=args.sift_affine_tilt))
     config = config.replace(precision=args.precision)
     lk = {}
     if args.split is not None:

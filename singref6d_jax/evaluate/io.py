@@ -91,12 +91,14 @@ def bop_method_name(config=None, method: str | None = None) -> str:
     """The ``METHOD`` part of a BOP results file name.
 
     ``method=None``: ``singref6d-{matcher}-{depth}`` of ``config`` (``None``: oracle depth +
-    SIFT), with ``-pointdsc`` appended when ``config`` registers with PointDSC. A given ``method`` is sanitised by one rule: every character other than ASCII
+    SIFT; the matcher ``asift`` for SIFT with ``sift.affine_tilt > 0``), with ``-pointdsc`` appended when ``config`` registers with PointDSC. A given ``method`` is sanitised by one rule: every character other than ASCII
     letters, digits and ``-`` becomes ``-`` (bop_toolkit splits the name on ``_`` and the
     extension on ``.``), e.g. ``"my_method v2.1"`` -> ``"my-method-v2-1"``.
     """
     if method is None:
         matcher = "sift" if config is None else config.matcher
+        if matcher == "sift" and config is not None and config.sift.affine_tilt:
+            matcher = "asift"
         depth = "oracle" if config is None else config.depth
         method = f"singref6d-{matcher}-{depth}"
         if getattr(config, "registration", "ransac") == "pointdsc":

@@ -239,7 +239,8 @@ def _setting(config, weights: Mapping | None) -> dict:
     setting = {"matcher": config.matcher, "depth": config.depth,
                "depth_prior": config.depth_prior, "crop_size": config.crop_size,
                "verify": config.verify is not None, "precision": _compute_dtypes(config),
-               "registration": config.registration}
+               "registration": config.registration,
+               "sift_affine_tilt": config.sift.affine_tilt if config.matcher == "sift" else None}
     if weights is None:
         return setting
     if not isinstance(weights, Mapping):

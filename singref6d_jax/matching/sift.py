@@ -2,6 +2,12 @@
 mutual-nearest-neighbour check, restricted to the object masks, emitting the padded
 :class:`~singref6d_jax.matching.padded.Matches` format every matcher shares.
 
+With ``SiftConfig.affine_tilt > 0`` the keypoints are those of ASIFT (Morel & Yu, "ASIFT: A
+New Framework for Fully Affine Invariant Image Comparison", SIAM J. Imaging Sci. 2009;
+OpenCV's ``AffineFeature`` around the same SIFT): each image is also described under
+simulated camera tilts, so surfaces seen at a grazing angle in one view and frontally in
+the other still match. Plain SIFT finds few matches beyond a 45-60 degree viewpoint gap.
+
 Host-side (OpenCV); not traceable by ``jit``.
 """
 
@@ -22,18 +28,28 @@ class SiftConfig:
     """num_slots: static match capacity. ratio: Lowe ratio threshold. mutual: keep only
     mutual nearest neighbours. nfeatures: SIFT keypoint budget per image (0 = no cap).
     contrast_threshold: OpenCV's SIFT contrast threshold (lower finds more keypoints in
-    low-texture or dark crops)."""
+    low-texture or dark crops).
+    affine_tilt: 0 (plain SIFT) or the largest simulated tilt of ASIFT (``AffineFeature``'s
+      ``maxTilt``: tilts 1, √2, 2, ... up to it, each at rotations 72° / tilt apart; 4 covers
+      surfaces up to about 75° from frontal); ``nfeatures`` then caps each simulated view.
+      Detections of one point in several simulated views are merged: one match per query
+      pixel and per reference pixel (rounded), the best ratio margin kept."""
     num_slots: int = 2048
     ratio: float = 0.8
     mutual: bool = True
     nfeatures: int = 4000
     contrast_threshold: float = 0.02
+    affine_tilt: int = 0
 
     def __post_init__(self):
         if self.num_slots < 1:
             raise ValueError(f"num_slots: got {self.num_slots}, expected >= 1")
         if not 0 < self.ratio <= 1:
             raise ValueError(f"ratio: got {self.ratio}, expected in (0, 1]")
+        if isinstance(self.affine_tilt, bool) or not isinstance(self.affine_tilt, int) \
+                or self.affine_tilt < 0:
+            raise ValueError(f"affine_tilt: got {self.affine_tilt!r}, expected an int: 0 (plain "
+                             "SIFT) or >= 1 (ASIFT's largest simulated tilt)")
 
 
 def _gray_u8(img: np.ndarray, name: str) -> np.ndarray:
@@ -71,8 +87,14 @@ def sift_match(image0: np.ndarray, image1: np.ndarray, mask0=None, mask1=None,
     g0, g1 = _gray_u8(image0, "image0"), _gray_u8(image1, "image1")
     m0, m1 = _mask_u8(mask0, g0.shape, "mask0"), _mask_u8(mask1, g1.shape, "mask1")
     sift = cv2.SIFT_create(nfeatures=cfg.nfeatures, contrastThreshold=cfg.contrast_threshold)
+    if cfg.affine_tilt:
+        sift = cv2.AffineFeature_create(sift, maxTilt=cfg.affine_tilt)
     kp0, d0 = sift.detectAndCompute(g0, m0)
     kp1, d1 = sift.detectAndCompute(g1, m1)
+    if cfg.affine_tilt:
+        # keypoints mapped back from a simulated view can land a pixel outside the mask
+        kp0, d0 = _inside(kp0, d0, m0)
+        kp1, d1 = _inside(kp1, d1, m1)
     empty = (np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0,)))
     if d0 is None or d1 is None or len(kp0) < 2 or len(kp1) < 2:
         return pad_matches(*empty, cfg.num_slots)
@@ -93,7 +115,33 @@ def sift_match(image0: np.ndarray, image1: np.ndarray, mask0=None, mask1=None,
     sc = np.array([p[2] for p in pairs], np.float32)
     k0 = np.array([kp0[i].pt for i in i0], np.float32)
     k1 = np.array([kp1[i].pt for i in i1], np.float32)
+    if cfg.affine_tilt:
+        k0, k1, sc = _merge_duplicates(k0, k1, sc)
     return pad_matches(k0, k1, sc, cfg.num_slots)
+
+
+def _inside(kp, desc, mask):
+    """The keypoints (and descriptor rows) at a nonzero pixel of ``mask`` (all if None)."""
+    if mask is None or desc is None or not len(kp):
+        return kp, desc
+    h, w = mask.shape
+    uv = np.round(np.array([k.pt for k in kp])).astype(np.int64)
+    ok = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    ok[ok] = mask[uv[ok, 1], uv[ok, 0]] > 0
+    idx = np.flatnonzero(ok)
+    return [kp[i] for i in idx], desc[idx]
+
+
+def _merge_duplicates(k0, k1, sc):
+    """One match per rounded query pixel and per rounded reference pixel (the best score):
+    ASIFT detects a point once per simulated view it survives in."""
+    order = np.argsort(-sc, kind="stable")
+    keep = order
+    for k in (k0, k1):
+        _, first = np.unique(np.round(k[keep]).astype(np.int64), axis=0, return_index=True)
+        keep = keep[np.sort(first)]
+    keep = np.sort(keep)
+    return k0[keep], k1[keep], sc[keep]
 
 
 def sift_match_batch(images0, images1, masks0=None, masks1=None,

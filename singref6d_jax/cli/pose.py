@@ -116,7 +116,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--sift-affine-tilt", type=int, default=None, metavar="T",
                    help="SIFT matching (no --loftr-weights): 0 = plain SIFT (default), T >= 1 "
                         "= ASIFT, SIFT also on views with simulated tilts up to T (4: many "
-                        "more matches beyond a 45-degree viewpoint gap, at about 30x the "
+                        "more matches beyond a 45-degree viewpoint gap, at about 16x the "
                         "matching time)")
     return p
 

@@ -116,7 +116,7 @@ def add_eval_args(p):
     p.add_argument("--sift-affine-tilt", type=int, default=None, metavar="T",
                    help="SIFT matcher: 0 = plain SIFT (the paper's SIFT baseline; the "
                    "default), T >= 1 = ASIFT, SIFT also on views with simulated tilts up to "
-                   "T (4: many more matches beyond a 45-degree viewpoint gap, at about 30x "
+                   "T (4: many more matches beyond a 45-degree viewpoint gap, at about 16x "
                    "the matching time)")
     p.add_argument("--depth-weights", default=None,
                    help="DAv2 weights: converted .npz, official file, registry name (weights list)")

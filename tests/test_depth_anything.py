@@ -322,9 +322,13 @@ def test_attention_chunking_equals_unchunked(tiny, tiny_ref, B, chunk):
     # one trace gives both the program that runs and the jaxpr inspected below
     traced = _apply.trace(params, cfg.replace(attn_q_chunk=chunk), x)
     d, f = traced.lower().compile()(params, x)
-    assert rel_err(d, ref_d) <= 1e-6
+    # two float32 programs that sum the attention in another order: a few ulps per layer
+    # (1.03e-6 seen on an AVX-512 host, under 1e-6 on AVX2 ones); a chunking error (a row
+    # lost, a padded row counted) changes the tokens by far more
+    tol = 5e-6
+    assert rel_err(d, ref_d) <= tol
     for (t, c), (rt, rc) in zip(f["encoder"], ref_f["encoder"]):
-        assert rel_err(t, rt) <= 1e-6 and rel_err(c, rc) <= 1e-6
+        assert rel_err(t, rt) <= tol and rel_err(c, rc) <= tol
     # both code paths are covered: only the 39-step case runs as a loop
     assert ("scan" in str(traced.jaxpr)) == (B * -(-25 // chunk) > 32)
 

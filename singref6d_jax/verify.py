@@ -162,8 +162,8 @@ class VerifyConfig:
       sample, all stricter. Predicted depth bends and rescales each view's surface, so the
       dense score of a right pose falls (the per-view scale error alone moves the two
       surfaces apart by about ``2 e z``): on the viewpoint-gap preset with ASIFT matches and
-      typical error, right poses with 20-260 matches scored below 0.12 and were rejected
-      (``benchmarks/RESULTS.md``, "ASIFT").
+      typical error, right poses with tens to hundreds of matches scored below 0.12 and
+      were rejected (``benchmarks/RESULTS.md``, "ASIFT").
 
     The defaults of ``min_score``, ``strong_score`` and the local search were chosen on the
     viewpoint-gap preset (``benchmarks/RESULTS.md``, issue #13) as the largest AR at large
